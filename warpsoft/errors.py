@@ -1,0 +1,37 @@
+"""Exceptions raised by warpsoft.
+
+Every error says what was wrong, where (which tetrahedron, node, cable point or
+step) and what to do about it.
+"""
+
+
+class WarpsoftError(Exception):
+    """Base class of all warpsoft errors."""
+
+
+class MeshError(WarpsoftError, ValueError):
+    """A tetrahedral mesh is invalid (bad coordinates, degenerate or badly indexed elements)."""
+
+
+class ModelError(WarpsoftError, ValueError):
+    """A robot, material, cable or simulator parameter is invalid."""
+
+
+class SimulationError(WarpsoftError, RuntimeError):
+    """A time step produced NaN or ran away."""
+
+
+class ConvergenceError(WarpsoftError, RuntimeError):
+    """An iterative solve (static equilibrium, Newton step) did not converge.
+
+    Attributes ``iterations`` and ``residual`` say how far it got.
+    """
+
+    def __init__(self, message, iterations=None, residual=None):
+        super().__init__(message)
+        self.iterations = iterations
+        self.residual = residual
+
+
+class LMIInfeasible(WarpsoftError, RuntimeError):
+    """A controller design request cannot be met; the message says what is achievable."""

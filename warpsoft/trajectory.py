@@ -1,0 +1,100 @@
+"""A recorded simulation: the plain-numpy record that `Simulator.run` returns.
+
+Everything here is host memory (numpy), SI units: seconds, metres, metres per
+second, newtons. It is what plots, metrics and the USD exporter consume.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Trajectory:
+    """Samples of one simulation.
+
+    Attributes:
+        times: (T,) sample times [s].
+        positions: (T, N, 3) node positions [m].
+        velocities: (T, N, 3) node velocities [m/s].
+        tensions: (T, m) cable tensions applied during the step that ends at
+            each sample [N] (the first row is the tension at t = times[0]).
+        surface: (F, 3) boundary triangles of the tetrahedral mesh (node
+            indices, outward-oriented), for rendering.
+        fixed_nodes: (k,) indices of the fixed nodes.
+        cable_paths: one (T, k_c, 3) array per cable: the world positions of
+            its routing points at each sample [m] (the pull point included).
+        cable_names: one name per cable.
+        dt: the simulation time step [s].
+        info: free-form run information (solver iterations, wall time, the
+            number of steps in which a tension limit was active, ...).
+    """
+
+    times: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    tensions: np.ndarray
+    surface: np.ndarray
+    fixed_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cable_paths: list = field(default_factory=list)
+    cable_names: list = field(default_factory=list)
+    dt: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.times = np.asarray(self.times, dtype=np.float64)
+        self.positions = np.asarray(self.positions, dtype=np.float64)
+        self.velocities = np.asarray(self.velocities, dtype=np.float64)
+        self.tensions = np.asarray(self.tensions, dtype=np.float64).reshape(len(self.times), -1)
+        self.surface = np.asarray(self.surface, dtype=np.int64).reshape(-1, 3)
+        self.fixed_nodes = np.asarray(self.fixed_nodes, dtype=np.int64).reshape(-1)
+        T = len(self.times)
+        if self.positions.shape[0] != T or self.positions.ndim != 3 or self.positions.shape[2] != 3:
+            raise ValueError(
+                f"Trajectory.positions must have shape (T, N, 3) with T = {T} samples; got {self.positions.shape}"
+            )
+        if self.velocities.shape != self.positions.shape:
+            raise ValueError(
+                f"Trajectory.velocities must have the shape of positions {self.positions.shape}; got {self.velocities.shape}"
+            )
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.times)
+
+    @property
+    def num_nodes(self) -> int:
+        return self.positions.shape[1]
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1] - self.times[0]) if len(self.times) else 0.0
+
+    def save(self, path):
+        """Save as a compressed .npz (arrays only; `info` as a JSON string)."""
+        import json
+
+        arrays = dict(
+            times=self.times, positions=self.positions, velocities=self.velocities,
+            tensions=self.tensions, surface=self.surface, fixed_nodes=self.fixed_nodes,
+            dt=np.array(self.dt), info=np.array(json.dumps(self.info, default=str)),
+            cable_names=np.array(self.cable_names, dtype=str),
+        )
+        for i, p in enumerate(self.cable_paths):
+            arrays[f"cable_path_{i}"] = p
+        np.savez_compressed(path, **arrays)
+
+    @classmethod
+    def load(cls, path) -> "Trajectory":
+        import json
+
+        with np.load(path, allow_pickle=False) as z:
+            n_cables = len([k for k in z.files if k.startswith("cable_path_")])
+            return cls(
+                times=z["times"], positions=z["positions"], velocities=z["velocities"],
+                tensions=z["tensions"], surface=z["surface"], fixed_nodes=z["fixed_nodes"],
+                cable_paths=[z[f"cable_path_{i}"] for i in range(n_cables)],
+                cable_names=[str(s) for s in z["cable_names"]], dt=float(z["dt"]),
+                info=json.loads(str(z["info"])),
+            )
