@@ -1,0 +1,209 @@
+"""Implicit (backward) Euler, as SOFA's EulerImplicitSolver (paper section II-A).
+
+With h the time step, M the mass, K the corotated stiffness R K_e R^T at the
+linearisation point y and D = a M + b K (Rayleigh), one step solves
+
+    (M + h D + h^2 K) dv = h (f(y, v_k) - K (q_n + h v_k - y)) - M (v_k - v_n)
+    v_{k+1} = v_k + dv,   y_{k+1} = q_{n+1} = q_n + h v_{k+1}
+
+f = elastic + gravity + cable forces - D v. The first iteration (y = q_n,
+v_k = v_n) is SOFA's single linearised solve, the right-hand side becoming
+h (f_n - h K v_n); further iterations (`newton_iterations` > 1) are Newton
+corrections of the backward-Euler residual with the same SPD matrix, refreshed
+at each iterate. Fixed DOFs are projected (identity rows, zero right-hand side).
+
+Linear solvers: "scipy-direct" (the CPU default: the BSR matrix assembled by
+Warp is handed to scipy's sparse LU, zero-copy; exact), "scipy-cg" (scipy's CG
+with a block-Jacobi preconditioner), "warp-cg" (the CUDA default:
+warp.optim.linear CG, the whole step stays on the device). Soft robots make
+M + h D + h^2 K stiffness-dominated (the SoftRobots trunk at h = 0.01 s needs
+about 1700 block-Jacobi CG iterations at a relative tolerance of 1e-8), so on
+the CPU a factorisation per step is about ten times faster than CG.
+
+Linear state feedback u = u0 + G_v v + G_q (q - q_eq) can be treated inside the
+implicit solve (`feedback=`): with u(v) linear in v_{k+1}, the system becomes
+(A - h H^T G) dv = rhs, G = G_v + h G_q (m x 3N, rank m), solved exactly by the
+Woodbury identity with m extra solves of A.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import warp as wp
+import warp.sparse as wsp
+
+from .errors import ModelError
+
+LINEAR_SOLVERS = ("auto", "scipy-cg", "scipy-direct", "warp-cg")
+
+
+class ImplicitEuler:
+    """Backward-Euler solver of one `Model` (Newton's `Solver.step` shape).
+
+    Args:
+        model: the device-side Model.
+        newton_iterations: 1 = one linearised solve per step (SOFA); more =
+            Newton iterations on the backward-Euler residual.
+        linear_solver: one of LINEAR_SOLVERS ("auto": scipy-direct on cpu, warp-cg on cuda).
+        tol: relative residual tolerance of the iterative solve (default 1e-8
+            in float64, 1e-5 in float32).
+        max_iterations: iteration cap of the iterative solve.
+        max_speed: a node faster than this [m/s] (or NaN) means the step ran away.
+    """
+
+    def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=2000,
+                 max_speed=1.0e3):
+        if linear_solver not in LINEAR_SOLVERS:
+            raise ModelError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
+        if linear_solver == "auto":
+            linear_solver = "scipy-direct" if model.device.is_cpu else "warp-cg"
+        if linear_solver.startswith("scipy") and not model.device.is_cpu:
+            raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
+        if int(newton_iterations) < 1:
+            raise ModelError(f"newton_iterations must be >= 1; got {newton_iterations}")
+        self.model = model
+        self.newton_iterations = int(newton_iterations)
+        self.linear_solver = linear_solver
+        self.tol = float(tol) if tol is not None else (1e-8 if model.dtype == "float64" else 1e-5)
+        self.max_iterations = int(max_iterations)
+        self.max_speed = float(max_speed)
+        m, dev, N = model, model.device, model.num_nodes
+        z = lambda: wp.zeros(N, dtype=m.vec3, device=dev)
+        self.f_el, self.Kw, self.f_c, self.Mv, self.Mv_n = z(), z(), z(), z(), z()
+        self.w, self.rhs, self.dv, self.y, self.v_k = z(), z(), z(), z(), z()
+        self.rot = wp.zeros(m.num_tets, dtype=m.mat33, device=dev)
+        self.energy = wp.zeros(m.num_tets, dtype=m.scalar, device=dev)
+        self.lengths = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=dev)
+        self.flag = wp.array([np.iinfo(np.int32).max], dtype=wp.int32, device=dev)
+        self.consistent_mass = bool(np.any(m.M.values.numpy().reshape(-1, 9)[m.block_row.numpy() != m.block_col.numpy()]))
+        self.last_iterations = 0
+        self.total_iterations = 0
+        self._scipy_pattern = None
+
+    # ---------------------------------------------------------------- pieces
+    def _mass_times(self, v, out):
+        m = self.model
+        if self.consistent_mass:
+            wsp.bsr_mv(m.M, v, out, alpha=1.0, beta=0.0)
+        else:
+            wp.launch(m.kernels["lumped_mass_times"], m.num_nodes, inputs=[m.mass, v, out], device=m.device)
+
+    def assemble(self, q_n, v_k, y, tensions, h, first):
+        """Fill self.model.A and self.rhs for the iterate (y, v_k); `first`: v_k is v_n."""
+        m, k, dev = self.model, self.model.kernels, self.model.device
+        S = m.scalar
+        wp.launch(k["set_scaled"], m.nnzb, inputs=[m.M.values, S(1.0 + h * m.alpha), m.A.values], device=dev)
+        self.f_el.zero_()
+        self.Kw.zero_()
+        wp.launch(k["damping_work_vector"], m.num_nodes, inputs=[v_k, q_n, y, S(h), S(m.beta), self.w], device=dev)
+        wp.launch(k["corotated_forces"], m.num_tets, device=dev, inputs=[
+            y, self.w, m.tets, m.Bm, m.vol, m.mu, m.lam, m.polar_iterations, S(h * m.beta + h * h),
+            m.block_index, 1, self.f_el, self.Kw, self.rot, self.energy, m.A.values])
+        # the elastic kernel scales the blocks it writes by h b + h^2; Kw holds K w unscaled
+        self.f_c.zero_()
+        self.lengths.zero_()
+        if m.num_segments:
+            wp.launch(m.cable_kernels["cable_forces"], m.num_segments, device=dev, inputs=[
+                y, m.seg_a, m.seg_b, m.seg_cable, m.point_nodes, m.point_weights, m.point_rest,
+                tensions, self.f_c, self.lengths])
+        self._mass_times(v_k, self.Mv)
+        if first:
+            wp.copy(self.Mv_n, self.Mv)
+        wp.launch(k["step_rhs"], m.num_nodes, device=dev, inputs=[
+            self.f_el, m.f_ext, self.f_c, self.Kw, self.Mv, self.Mv_n, m.fixed, S(h), S(m.alpha), self.rhs])
+        wp.launch(k["project_fixed_blocks"], m.nnzb, inputs=[m.block_row, m.block_col, m.fixed, m.A.values],
+                  device=dev)
+
+    # ---------------------------------------------------------------- solves
+    def _scipy_matrix(self):
+        m = self.model
+        vals = m.A.values.numpy().reshape(-1, 3, 3)
+        N = m.num_nodes
+        return sp.bsr_matrix((vals, m.columns_np, m.offsets_np), shape=(3 * N, 3 * N))
+
+    def _block_jacobi(self, A):
+        m = self.model
+        diag_pos = m.offsets_np[:-1] + np.array(
+            [np.searchsorted(m.columns_np[m.offsets_np[i]:m.offsets_np[i + 1]], i) for i in range(m.num_nodes)])
+        inv = np.linalg.inv(A.data[diag_pos])
+
+        def apply(x):
+            return np.einsum("nij,nj->ni", inv, x.reshape(-1, 3)).ravel()
+
+        return spla.LinearOperator(A.shape, matvec=apply, dtype=np.float64)
+
+    def solve(self, rhs_np_list=None):
+        """Solve A dv = rhs in place (self.dv); returns the iteration count.
+
+        With `rhs_np_list` (host vectors, cpu solvers only) solves for those
+        instead and returns (solutions, iterations)."""
+        m = self.model
+        if self.linear_solver == "warp-cg":
+            import warp.optim.linear as wla
+
+            P = wla.preconditioner(m.A, "diag")
+            its, _, _ = wla.cg(m.A, self.rhs, self.dv, tol=self.tol, maxiter=self.max_iterations, M=P,
+                               check_every=10)
+            return int(its)
+        A = self._scipy_matrix()
+        if self.linear_solver == "scipy-direct":
+            lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
+            if rhs_np_list is not None:
+                return [lu.solve(r) for r in rhs_np_list], 0
+            self.dv.assign(lu.solve(self.rhs.numpy().ravel().astype(np.float64)).reshape(-1, 3))
+            return 0
+        P = self._block_jacobi(A)
+        count = [0]
+
+        def cb(_):
+            count[0] += 1
+
+        def cg(b, x0):
+            if not np.any(b):
+                return np.zeros_like(b)
+            x, info = spla.cg(A, b, x0=x0, rtol=self.tol, atol=0.0, maxiter=self.max_iterations, M=P, callback=cb)
+            return x
+
+        if rhs_np_list is not None:
+            return [cg(r, None) for r in rhs_np_list], count[0]
+        x = cg(self.rhs.numpy().ravel().astype(np.float64), self.dv.numpy().ravel().astype(np.float64))
+        self.dv.assign(x.reshape(-1, 3).astype(m.np_dtype))
+        return count[0]
+
+    # ---------------------------------------------------------------- step
+    def step(self, state_in, state_out, control, dt, step_index=0, feedback=None):
+        """Advance state_in by dt [s] into state_out under control.tensions [N].
+
+        `feedback` (optional): an object with `update_tensions(q, v, h, tensions)`
+        (a device-side kernel launch writing u) and, for the implicit treatment,
+        `woodbury(solver, h)`. Returns the linear-solve iteration count.
+        """
+        m, k, dev = self.model, self.model.kernels, self.model.device
+        h = float(dt)
+        wp.copy(self.v_k, state_in.v)
+        wp.copy(self.y, state_in.q)
+        its = 0
+        for it in range(self.newton_iterations):
+            if feedback is not None:
+                feedback.update_tensions(state_in.q, self.v_k, h, control.tensions)
+            self.assemble(state_in.q, self.v_k, self.y, control.tensions, h, first=(it == 0))
+            if feedback is not None and getattr(feedback, "implicit", False):
+                its += feedback.implicit_solve(self, h)
+            else:
+                its += self.solve()
+            wp.launch(k["update_state"], m.num_nodes, device=dev,
+                      inputs=[self.v_k, self.dv, state_in.q, m.fixed, m.scalar(h), state_out.v, state_out.q])
+            if it + 1 < self.newton_iterations:
+                wp.copy(self.v_k, state_out.v)
+                wp.copy(self.y, state_out.q)
+        wp.launch(k["check_finite"], m.num_nodes, device=dev,
+                  inputs=[state_out.v, m.scalar(self.max_speed), int(step_index), self.flag])
+        self.last_iterations = its
+        self.total_iterations += its
+        return its
+
+    def failed_step(self):
+        """The first step index at which the state was NaN or ran away, or None."""
+        s = int(self.flag.numpy()[0])
+        return None if s == np.iinfo(np.int32).max else s

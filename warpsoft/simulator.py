@@ -1,0 +1,195 @@
+"""`Simulator`: the friendly front of a robot's Model, State, Control and solver."""
+from __future__ import annotations
+
+import time as _time
+from types import SimpleNamespace
+
+import numpy as np
+import warp as wp
+
+from .errors import ModelError, SimulationError
+from .integrator import ImplicitEuler
+from .trajectory import Trajectory
+
+
+class Simulator:
+    """Simulate a `SoftRobot` with implicit Euler on a Warp device.
+
+    Args:
+        robot: the SoftRobot (frozen by this call).
+        dt: time step [s] (> 0).
+        device: "cpu" or "cuda:0" (any Warp device).
+        dtype: "float64" (default; linearisation and control need it) or "float32".
+        pull_only: clamp negative cable tensions at 0 (cables only pull); by
+            default they are allowed (the paper's idealisation) and counted.
+        initial_positions, initial_velocities: (N, 3) [m], [m/s]; default rest, 0.
+        **solver_options: passed to `ImplicitEuler` (newton_iterations,
+            linear_solver, tol, max_iterations, max_speed).
+    """
+
+    def __init__(self, robot, dt=0.01, device="cpu", dtype="float64", *, pull_only=False,
+                 initial_positions=None, initial_velocities=None, **solver_options):
+        if not (np.isfinite(dt) and dt > 0):
+            raise ModelError(f"Simulator: dt must be a positive time step in seconds; got {dt!r}")
+        self.robot = robot.freeze()
+        self.dt = float(dt)
+        self.pull_only = bool(pull_only)
+        self.model = robot.model(device, dtype)
+        self.solver = ImplicitEuler(self.model, **solver_options)
+        self.control = self.model.control()
+        self._states = [self.model.state(), self.model.state()]
+        self.reset(initial_positions, initial_velocities)
+
+    @property
+    def device(self):
+        return self.model.device
+
+    @property
+    def state(self):
+        return self._states[0]
+
+    def reset(self, positions=None, velocities=None, time=0.0):
+        """Set the state (default: rest shape at rest) and the clock [s]."""
+        N = self.robot.num_nodes
+        for name, a in (("positions", positions), ("velocities", velocities)):
+            if a is not None and np.asarray(a).shape != (N, 3):
+                raise ModelError(f"Simulator.reset: {name} must have shape ({N}, 3); got {np.asarray(a).shape}")
+        q = self.robot.mesh.nodes if positions is None else positions
+        v = np.zeros((N, 3)) if velocities is None else velocities
+        self._states[0].q.assign(np.asarray(q, dtype=self.model.np_dtype))
+        self._states[0].v.assign(np.asarray(v, dtype=self.model.np_dtype))
+        self.time = float(time)
+        self.steps = 0
+
+    def positions(self) -> np.ndarray:
+        return self.state.q.numpy().astype(np.float64)
+
+    def velocities(self) -> np.ndarray:
+        return self.state.v.numpy().astype(np.float64)
+
+    # ------------------------------------------------------------------ steps
+    def _tension_source(self, tensions):
+        """Normalise `tensions` into (host_fn or None, device feedback or None)."""
+        m = self.robot.num_cables
+        if tensions is None:
+            u = np.zeros(m)
+            return (lambda t, s: u), None
+        if hasattr(tensions, "feedback_for"):
+            return None, tensions.feedback_for(self)
+        if callable(tensions):
+            return tensions, None
+        u = self.robot.check_tensions(tensions, "Simulator tensions")
+        return (lambda t, s: u), None
+
+    def _host_tensions(self, fn):
+        view = SimpleNamespace(time=self.time, positions=self.positions(), velocities=self.velocities(), step=self.steps)
+        try:
+            u = fn(self.time, view)
+        except Exception as exc:
+            raise ModelError(f"the tensions callback failed at t = {self.time:.4g} s: {exc}") from exc
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.robot.num_cables,) or not np.all(np.isfinite(u)):
+            raise ModelError(
+                f"the tensions callback returned {u.tolist() if u.size < 20 else u.shape} at t = {self.time:.4g} s; "
+                f"it must return {self.robot.num_cables} finite tension(s) [N]"
+            )
+        return u
+
+    def step(self, tensions=None, feedback=None):
+        """One implicit step of dt under `tensions` (m,) [N] (host) or a device `feedback`."""
+        if feedback is None:
+            u = np.zeros(self.robot.num_cables) if tensions is None else self.robot.check_tensions(tensions)
+            if self.pull_only:
+                u = np.maximum(u, 0.0)
+            if self.robot.num_cables:
+                self.control.tensions.assign(u.astype(self.model.np_dtype))
+        s_in, s_out = self._states
+        self.solver.step(s_in, s_out, self.control, self.dt, step_index=self.steps, feedback=feedback)
+        self._states.reverse()
+        self.steps += 1
+        self.time += self.dt
+        if self.model.device.is_cpu:
+            self._check(self.steps - 1)
+
+    def _check(self, upto):
+        bad = self.solver.failed_step()
+        if bad is not None:
+            raise SimulationError(
+                f"the simulation diverged at step {bad} (t = {(bad + 1) * self.dt:.4g} s): a velocity became NaN or "
+                f"exceeded max_speed = {self.solver.max_speed:g} m/s; reduce dt, tighten the solve tolerance, "
+                "or check the loads and the controller"
+            )
+
+    def run(self, duration, tensions=None, *, record_every=1, progress=False, reset=False) -> Trajectory:
+        """Simulate for `duration` [s] from the current state.
+
+        `tensions`: None (zero), an (m,) array [N], a callable
+        `tensions(t, state) -> (m,)` (state has .positions, .velocities, .time),
+        or a controller (an object with `feedback_for(simulator)`, run as a
+        per-step device kernel). Returns a `Trajectory` sampled every
+        `record_every` steps (the first sample is the initial state).
+        """
+        if not (np.isfinite(duration) and duration > 0):
+            raise ModelError(f"Simulator.run: duration must be > 0 s; got {duration!r}")
+        if reset:
+            self.reset()
+        n_steps = int(round(duration / self.dt))
+        fn, feedback = self._tension_source(tensions)
+        m = self.robot.num_cables
+        times, qs, vs, us = [], [], [], []
+        counts = dict(negative_tension_steps=0, clamped_steps=0)
+        if feedback is not None:
+            feedback.reset_counters()
+
+        def current_u():
+            if feedback is not None:
+                return feedback.last_tensions()
+            return self.control.tensions.numpy()[:m].astype(np.float64)
+
+        def record(u):
+            times.append(self.time)
+            qs.append(self.positions())
+            vs.append(self.velocities())
+            us.append(np.asarray(u, dtype=np.float64).copy())
+
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_steps, desc="simulating", unit="step", leave=False)
+        t0 = _time.perf_counter()
+        its0 = self.solver.total_iterations
+        u_first = self._host_tensions(fn) if fn is not None else np.zeros(m)
+        record(u_first if fn is not None else (feedback.initial_tensions(self) if feedback is not None else u_first))
+        for i in range(n_steps):
+            if fn is not None:
+                u = u_first if i == 0 else self._host_tensions(fn)
+                if np.any(u < 0):
+                    counts["negative_tension_steps"] += 1
+                    if self.pull_only:
+                        counts["clamped_steps"] += 1
+                self.step(u)
+            else:
+                self.step(feedback=feedback)
+            if (i + 1) % record_every == 0 or i + 1 == n_steps:
+                if not self.model.device.is_cpu:
+                    self._check(self.steps)
+                record(current_u())
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        wp.synchronize_device(self.model.device)
+        self._check(self.steps)
+        wall = _time.perf_counter() - t0
+        info = dict(steps=n_steps, wall_time_s=wall, device=str(self.model.device), dtype=self.model.dtype,
+                    linear_solver=self.solver.linear_solver, solve_tolerance=self.solver.tol,
+                    linear_iterations=self.solver.total_iterations - its0, pull_only=self.pull_only, **counts)
+        if feedback is not None:
+            info.update(feedback.counters())
+        rb = self.robot
+        cable_paths = [np.stack([cab.positions(q) for q in qs]) for cab in rb.cables]
+        return Trajectory(times=np.array(times), positions=np.stack(qs), velocities=np.stack(vs),
+                          tensions=np.stack(us).reshape(len(times), m), surface=rb.mesh.surface_triangles(),
+                          fixed_nodes=rb.fixed_nodes, cable_paths=cable_paths,
+                          cable_names=[c.name for c in rb.cables], dt=self.dt, info=info)
