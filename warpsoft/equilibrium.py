@@ -66,13 +66,16 @@ def total_tangent(robot, q, u0, kind="tangent") -> sp.csr_matrix:
     return K.tocsr()
 
 
-def solve_equilibrium(robot, u0=None, *, guess=None, tol=1e-9, max_iterations=100, max_halvings=30) -> Equilibrium:
+def solve_equilibrium(robot, u0=None, *, guess=None, tol=1e-9, step_tol=1e-10, max_iterations=100,
+                      max_halvings=30) -> Equilibrium:
     """Solve eq. (2) by Newton with line search from the rest shape (or `guess`).
 
     Args:
         u0: cable tensions (m,) [N]; default zero.
         guess: starting positions (N, 3) [m].
-        tol: convergence when ||r_free|| <= tol * (||P|| + ||H^T u0|| ) [relative].
+        tol: convergence when ||r_free|| <= tol * (||P|| + ||H^T u0||) [relative],
+        step_tol: or when a full Newton step moves no node by more than step_tol
+            times the largest displacement (the residual's round-off floor).
     Raises ConvergenceError (with iterations and residual) when it does not converge.
     """
     robot.freeze()
@@ -91,7 +94,12 @@ def solve_equilibrium(robot, u0=None, *, guess=None, tol=1e-9, max_iterations=10
     r = residual(robot, q, u0).ravel()[free]
     norm = np.linalg.norm(r)
     it = 0
+    step_norm = np.inf
     while norm > tol * scale:
+        # below the round-off floor of the forces the residual stagnates: a full
+        # Newton step that moves no node by more than step_tol of the displacement converges too
+        if step_norm <= step_tol * max(np.abs(q - robot.mesh.nodes).max(), 1e-300):
+            break
         if it >= max_iterations:
             raise ConvergenceError(
                 f"equilibrium did not converge in {max_iterations} Newton iterations: residual {norm:.3e} N "
@@ -120,6 +128,7 @@ def solve_equilibrium(robot, u0=None, *, guess=None, tol=1e-9, max_iterations=10
                 # round-off, and a decrease of the residual norm is accepted instead
                 if pit <= pi - 1e-4 * alpha * slope or nt <= (1.0 - 1e-4 * alpha) * norm:
                     q, r, norm, accepted = qt, rt, nt, True
+                    step_norm = np.abs(step).max() if alpha == 1.0 else np.inf
                     break
                 alpha *= 0.5
             if accepted:

@@ -118,7 +118,7 @@ class ImplicitEuler:
     # ---------------------------------------------------------------- solves
     def _scipy_matrix(self):
         m = self.model
-        vals = m.A.values.numpy().reshape(-1, 3, 3)
+        vals = m.A.values.numpy().reshape(-1, 3, 3).astype(np.float64, copy=False)
         N = m.num_nodes
         return sp.bsr_matrix((vals, m.columns_np, m.offsets_np), shape=(3 * N, 3 * N))
 
@@ -151,7 +151,7 @@ class ImplicitEuler:
             lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
             if rhs_np_list is not None:
                 return [lu.solve(r) for r in rhs_np_list], 0
-            self.dv.assign(lu.solve(self.rhs.numpy().ravel().astype(np.float64)).reshape(-1, 3))
+            self.dv.assign(lu.solve(self.rhs.numpy().ravel().astype(np.float64)).reshape(-1, 3).astype(m.np_dtype))
             return 0
         P = self._block_jacobi(A)
         count = [0]
