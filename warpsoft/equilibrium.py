@@ -90,7 +90,10 @@ def solve_equilibrium(robot, u0=None, *, guess=None, tol=1e-9, step_tol=1e-10, m
     load = np.linalg.norm(robot.external_forces().ravel()[free])
     if robot.num_cables:
         load += np.linalg.norm((robot.actuation_matrix(q).T @ u0)[free])
-    scale = max(load, 1e-300)
+    # round-off floor of the elastic forces: about eps * E * h^2 per DOF (h the element size)
+    floor = 1e-12 * float(np.mean(robot.material.per_element(robot.mesh.num_tets)[0])) \
+        * float(np.mean(robot.mesh.element_size())) ** 2 * np.sqrt(free.size)
+    scale = max(load, floor / tol)
     r = residual(robot, q, u0).ravel()[free]
     norm = np.linalg.norm(r)
     it = 0

@@ -12,13 +12,21 @@ h (f_n - h K v_n); further iterations (`newton_iterations` > 1) are Newton
 corrections of the backward-Euler residual with the same SPD matrix, refreshed
 at each iterate. Fixed DOFs are projected (identity rows, zero right-hand side).
 
-Linear solvers: "scipy-direct" (the CPU default: the BSR matrix assembled by
-Warp is handed to scipy's sparse LU, zero-copy; exact), "scipy-cg" (scipy's CG
-with a block-Jacobi preconditioner), "warp-cg" (the CUDA default:
-warp.optim.linear CG, the whole step stays on the device). Soft robots make
-M + h D + h^2 K stiffness-dominated (the SoftRobots trunk at h = 0.01 s needs
-about 1700 block-Jacobi CG iterations at a relative tolerance of 1e-8), so on
-the CPU a factorisation per step is about ten times faster than CG.
+Linear solvers (the BSR matrix assembled by Warp is handed to scipy zero-copy
+on the CPU):
+- "scipy-lagged-lu" (the CPU default): CG preconditioned by the sparse LU of
+  an earlier step's matrix, refactored when CG needs more than
+  `refactor_iterations` iterations. The matrix changes only through the
+  element rotations, so the lagged factor is an excellent preconditioner and
+  the step pays a factorisation only now and then; the result is converged to
+  `tol` like any CG solve.
+- "scipy-direct": a fresh sparse LU every solve (exact).
+- "scipy-cg": CG with a block-Jacobi preconditioner.
+- "warp-cg" (the CUDA default): warp.optim.linear CG with a diagonal
+  preconditioner; the whole step stays on the device.
+Soft robots make M + h D + h^2 K stiffness-dominated (the SoftRobots trunk at
+h = 0.01 s needs about 1700 block-Jacobi CG iterations at a relative tolerance
+of 1e-8), which is why the CPU default leans on a factorisation.
 
 Linear state feedback u = u0 + G_v v + G_q (q - q_eq) can be treated inside the
 implicit solve (`feedback=`): with u(v) linear in v_{k+1}, the system becomes
@@ -35,7 +43,7 @@ import warp.sparse as wsp
 
 from .errors import ModelError
 
-LINEAR_SOLVERS = ("auto", "scipy-cg", "scipy-direct", "warp-cg")
+LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg")
 
 
 class ImplicitEuler:
@@ -45,7 +53,8 @@ class ImplicitEuler:
         model: the device-side Model.
         newton_iterations: 1 = one linearised solve per step (SOFA); more =
             Newton iterations on the backward-Euler residual.
-        linear_solver: one of LINEAR_SOLVERS ("auto": scipy-direct on cpu, warp-cg on cuda).
+        linear_solver: one of LINEAR_SOLVERS ("auto": scipy-lagged-lu on cpu, warp-cg on cuda).
+        refactor_iterations: with "scipy-lagged-lu", refactor when CG needs more.
         tol: relative residual tolerance of the iterative solve (default 1e-8
             in float64, 1e-5 in float32).
         max_iterations: iteration cap of the iterative solve.
@@ -53,11 +62,11 @@ class ImplicitEuler:
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=2000,
-                 max_speed=1.0e3):
+                 max_speed=1.0e3, refactor_iterations=20):
         if linear_solver not in LINEAR_SOLVERS:
             raise ModelError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
         if linear_solver == "auto":
-            linear_solver = "scipy-direct" if model.device.is_cpu else "warp-cg"
+            linear_solver = "scipy-lagged-lu" if model.device.is_cpu else "warp-cg"
         if linear_solver.startswith("scipy") and not model.device.is_cpu:
             raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
         if int(newton_iterations) < 1:
@@ -79,7 +88,9 @@ class ImplicitEuler:
         self.consistent_mass = bool(np.any(m.M.values.numpy().reshape(-1, 9)[m.block_row.numpy() != m.block_col.numpy()]))
         self.last_iterations = 0
         self.total_iterations = 0
-        self._scipy_pattern = None
+        self.refactor_iterations = int(refactor_iterations)
+        self._lu = None
+        self.factorizations = 0
 
     # ---------------------------------------------------------------- pieces
     def _mass_times(self, v, out):
@@ -147,12 +158,8 @@ class ImplicitEuler:
                                check_every=10)
             return int(its)
         A = self._scipy_matrix()
-        if self.linear_solver == "scipy-direct":
-            lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
-            if rhs_np_list is not None:
-                return [lu.solve(r) for r in rhs_np_list], 0
-            self.dv.assign(lu.solve(self.rhs.numpy().ravel().astype(np.float64)).reshape(-1, 3).astype(m.np_dtype))
-            return 0
+        if self.linear_solver in ("scipy-direct", "scipy-lagged-lu"):
+            return self._solve_lu(A, rhs_np_list)
         P = self._block_jacobi(A)
         count = [0]
 
@@ -170,6 +177,37 @@ class ImplicitEuler:
         x = cg(self.rhs.numpy().ravel().astype(np.float64), self.dv.numpy().ravel().astype(np.float64))
         self.dv.assign(x.reshape(-1, 3).astype(m.np_dtype))
         return count[0]
+
+    def _factor(self, A):
+        self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                             options=dict(SymmetricMode=True))
+        self.factorizations += 1
+
+    def _solve_lu(self, A, rhs_np_list):
+        """Direct (fresh LU) or lagged-LU-preconditioned CG solves of A x = b."""
+        m = self.model
+        single = rhs_np_list is None
+        bs = [self.rhs.numpy().ravel().astype(np.float64)] if single else list(rhs_np_list)
+        if self.linear_solver == "scipy-direct" or self._lu is None:
+            self._factor(A)
+            xs = list(self._lu.solve(np.column_stack(bs)).T)
+            its = 0
+        else:
+            P = spla.LinearOperator(A.shape, matvec=self._lu.solve, dtype=np.float64)
+            xs, its = [], 0
+            for b in bs:
+                count = [0]
+                x, info = spla.cg(A, b, rtol=self.tol, atol=0.0, maxiter=self.refactor_iterations, M=P,
+                                  callback=lambda _: count.__setitem__(0, count[0] + 1))
+                its += count[0]
+                if info != 0:  # the lagged factor is too old: refactor, solve exactly
+                    self._factor(A)
+                    x = self._lu.solve(b)
+                xs.append(x)
+        if single:
+            self.dv.assign(xs[0].reshape(-1, 3).astype(m.np_dtype))
+            return its
+        return xs, its
 
     # ---------------------------------------------------------------- step
     def step(self, state_in, state_out, control, dt, step_index=0, feedback=None):
