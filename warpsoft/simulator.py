@@ -8,6 +8,7 @@ import numpy as np
 import warp as wp
 
 from .errors import ModelError, SimulationError
+from .feedback import StateFeedback
 from .integrator import ImplicitEuler
 from .trajectory import Trajectory
 
@@ -76,6 +77,10 @@ class Simulator:
             return (lambda t, s: u), None
         if hasattr(tensions, "feedback_for"):
             return None, tensions.feedback_for(self)
+        if isinstance(tensions, StateFeedback):
+            if tensions.sim is not self:
+                raise ModelError("this StateFeedback was built for another Simulator")
+            return None, tensions
         if callable(tensions):
             return tensions, None
         u = self.robot.check_tensions(tensions, "Simulator tensions")
