@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -22,7 +23,8 @@ import warp as wp
 
 import warpsoft as ws
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "meshes" / "softrobots-trunk"
+# ../shared beside the repository (as CI has it), or WARPSOFT_SHARED
+SHARED = Path(os.environ.get("WARPSOFT_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "meshes" / "softrobots-trunk"
 
 
 def shared_trunk():

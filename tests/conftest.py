@@ -1,4 +1,5 @@
 """Shared fixtures: devices to test on, the shared reference data folder."""
+import os
 from pathlib import Path
 
 import numpy as np
@@ -8,8 +9,8 @@ import warp as wp
 wp.config.quiet = True
 wp.init()
 
-# CI clones the repository next to shared/, as /work/main and /work/shared
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+# CI clones the repository next to shared/, as /work/main and /work/shared (or WARPSOFT_SHARED)
+SHARED = Path(os.environ.get("WARPSOFT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 TRUNK_DIR = SHARED / "meshes" / "softrobots-trunk"
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
@@ -48,3 +49,9 @@ def shared_trunk_robot(**kw):
         pts = np.asarray(c["all_points"])[c["indices_used"]] * 1e-3
         robot.add_cable(pts, name=name.replace("cable", ""))
     return robot
+
+
+def exact(device):
+    """Solver options for tests that need the implicit step solved to round-off: the CPU
+    default is a (lagged-)LU solve; CUDA's CG needs a tight tolerance instead."""
+    return {} if device == "cpu" else dict(tol=1e-12)

@@ -5,6 +5,8 @@ import pytest
 import warpsoft as ws
 from warpsoft import fem
 
+from conftest import exact
+
 L, H = 0.05, 0.01
 
 
@@ -26,7 +28,7 @@ def total_energy(robot, model, q, v):
 
 def released(robot, device, dt, duration, **opts):
     q0 = robot.equilibrium(u0=[0.3]).positions  # deformed by the cable
-    sim = ws.Simulator(robot, dt=dt, device=device, initial_positions=q0, **opts)
+    sim = ws.Simulator(robot, dt=dt, device=device, initial_positions=q0, **exact(device), **opts)
     tr = sim.run(duration)
     model = sim.model
     return np.array([total_energy(robot, model, q, v) for q, v in zip(tr.positions, tr.velocities)]), tr
@@ -47,7 +49,7 @@ def test_undamped_dissipation_is_numerical_and_shrinks_with_dt(device):
     loss = []
     for dt in (1e-3, 5e-4):
         robot = beam_robot(gravity=(0.0, 0.0, 0.0))
-        sim = ws.Simulator(robot, dt=dt, device=device, initial_positions=q0)
+        sim = ws.Simulator(robot, dt=dt, device=device, initial_positions=q0, **exact(device))
         tr = sim.run(0.05)
         E = np.array([total_energy(robot, sim.model, q, v) for q, v in zip(tr.positions, tr.velocities)])
         assert np.all(np.diff(E) <= 1e-10 * abs(E[0]))  # backward Euler dissipates
@@ -64,7 +66,8 @@ def test_newton_iterations_solve_backward_euler(device):
     q0 = robot.equilibrium(u0=[0.3]).positions
     results = {}
     for iters in (1, 10):
-        sim = ws.Simulator(robot, dt=h, device=device, initial_positions=q0, newton_iterations=iters)
+        sim = ws.Simulator(robot, dt=h, device=device, initial_positions=q0, newton_iterations=iters,
+                           **exact(device))
         sim.step(np.zeros(1))
         results[iters] = (sim.positions(), sim.velocities())
     model = robot.host_model()
@@ -91,7 +94,7 @@ def test_float32_trajectory_matches_float64(device):
     assert err < 1e-3, err
 
 
-@pytest.mark.parametrize("solver", ["scipy-direct", "scipy-cg"])
+@pytest.mark.parametrize("solver", ["scipy-direct", "scipy-lagged-lu", "scipy-cg", "warp-cg"])
 def test_linear_solvers_agree(solver):
     robot = beam_robot(alpha=1.0, beta=0.01)
     ref = ws.Simulator(robot, dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=[0.2]).positions[-1]
@@ -99,8 +102,9 @@ def test_linear_solvers_agree(solver):
     tr = sim.run(0.1, tensions=[0.2])
     d = ref - robot.mesh.nodes
     assert np.linalg.norm(tr.positions[-1] - ref) < 1e-8 * np.linalg.norm(d)
-    if solver == "scipy-cg":
+    if solver in ("scipy-cg", "warp-cg"):
         assert tr.info["linear_iterations"] > 0
+    assert tr.info["unconverged_solves"] == 0
 
 
 def test_divergence_raises_simulation_error(device):

@@ -35,6 +35,8 @@ Woodbury identity with m extra solves of A.
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -42,6 +44,8 @@ import warp as wp
 import warp.sparse as wsp
 
 from .errors import ModelError
+
+log = logging.getLogger("warpsoft")
 
 LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg")
 
@@ -61,7 +65,7 @@ class ImplicitEuler:
         max_speed: a node faster than this [m/s] (or NaN) means the step ran away.
     """
 
-    def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=2000,
+    def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20):
         if linear_solver not in LINEAR_SOLVERS:
             raise ModelError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
@@ -91,6 +95,7 @@ class ImplicitEuler:
         self.refactor_iterations = int(refactor_iterations)
         self._lu = None
         self.factorizations = 0
+        self.unconverged_solves = 0  # iterative solves that hit max_iterations above tol
 
     # ---------------------------------------------------------------- pieces
     def _mass_times(self, v, out):
@@ -154,8 +159,10 @@ class ImplicitEuler:
             import warp.optim.linear as wla
 
             P = wla.preconditioner(m.A, "diag")
-            its, _, _ = wla.cg(m.A, self.rhs, self.dv, tol=self.tol, maxiter=self.max_iterations, M=P,
-                               check_every=10)
+            its, res, tol = wla.cg(m.A, self.rhs, self.dv, tol=self.tol, maxiter=self.max_iterations, M=P,
+                                   check_every=10)
+            if float(res) > float(tol):
+                self._unconverged(int(its), float(res) / max(float(tol), 1e-300) * self.tol)
             return int(its)
         A = self._scipy_matrix()
         if self.linear_solver in ("scipy-direct", "scipy-lagged-lu"):
@@ -170,6 +177,8 @@ class ImplicitEuler:
             if not np.any(b):
                 return np.zeros_like(b)
             x, info = spla.cg(A, b, x0=x0, rtol=self.tol, atol=0.0, maxiter=self.max_iterations, M=P, callback=cb)
+            if info != 0:
+                self._unconverged(count[0], np.linalg.norm(A @ x - b) / np.linalg.norm(b))
             return x
 
         if rhs_np_list is not None:
@@ -177,6 +186,12 @@ class ImplicitEuler:
         x = cg(self.rhs.numpy().ravel().astype(np.float64), self.dv.numpy().ravel().astype(np.float64))
         self.dv.assign(x.reshape(-1, 3).astype(m.np_dtype))
         return count[0]
+
+    def _unconverged(self, iterations, rel_residual):
+        if self.unconverged_solves == 0:
+            log.warning("linear solve not converged: %d iterations, relative residual %.2e above tol %.1e; "
+                        "raise max_iterations or loosen tol", iterations, rel_residual, self.tol)
+        self.unconverged_solves += 1
 
     def _factor(self, A):
         self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,

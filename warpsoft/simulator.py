@@ -189,7 +189,8 @@ class Simulator:
         wall = _time.perf_counter() - t0
         info = dict(steps=n_steps, wall_time_s=wall, device=str(self.model.device), dtype=self.model.dtype,
                     linear_solver=self.solver.linear_solver, solve_tolerance=self.solver.tol,
-                    linear_iterations=self.solver.total_iterations - its0, pull_only=self.pull_only, **counts)
+                    linear_iterations=self.solver.total_iterations - its0, pull_only=self.pull_only,
+                    unconverged_solves=self.solver.unconverged_solves, **counts)
         if feedback is not None:
             info.update(feedback.counters())
         rb = self.robot

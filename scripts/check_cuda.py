@@ -1,0 +1,68 @@
+"""CPU/CUDA parity of the trunk simulation (run it through the device tool).
+
+The trunk (the shared SoftRobots mesh if found, else the generated one with
+preset "softrobots") is started at its static equilibrium and pulled by cable 0
+for `--steps` implicit steps, on the CPU (scipy sparse LU, exact) and on CUDA
+(warp-cg at a tight tolerance), in float64 and float32. Prints the relative
+difference of the final positions: targets 1e-9 (float64) and 1e-4 (float32).
+
+    python scripts/check_cuda.py [--steps 100] [--tol64 1e-14] [--tol32 1e-6]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+import warp as wp
+
+import warpsoft as ws
+from bench_step import SHARED, generated_trunk, shared_trunk
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--tol64", type=float, default=1e-14)
+    ap.add_argument("--tol32", type=float, default=1e-6)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    robot = shared_trunk() if (SHARED / "trunk.vtk").exists() else generated_trunk("softrobots")
+    eq = robot.equilibrium()
+    u = np.zeros(robot.num_cables)
+    u[0] = 0.3
+    dur = a.steps * 0.01
+
+    def run(device, dtype, solver, tol):
+        sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver=solver, tol=tol,
+                           initial_positions=eq.positions)
+        t = time.perf_counter()
+        tr = sim.run(dur, tensions=u, record_every=a.steps)
+        return tr.positions[-1], time.perf_counter() - t, tr.info
+
+    ref, t_ref, _ = run("cpu", "float64", "scipy-direct", None)
+    disp = np.linalg.norm(ref - eq.positions)
+    rows = []
+    for dtype, tol, target in (("float64", a.tol64, 1e-9), ("float32", a.tol32, 1e-4)):
+        q, t, info = run("cuda:0", dtype, "warp-cg", tol)
+        rel = float(np.linalg.norm(q - ref) / np.linalg.norm(ref))
+        rel_d = float(np.linalg.norm(q - ref) / disp)
+        rows.append(dict(dtype=dtype, tol=tol, rel_positions=rel, rel_displacement=rel_d, target=target,
+                         passed=rel <= target, wall_s=t, cg_iterations_per_step=info["linear_iterations"] / a.steps,
+                         unconverged=info["unconverged_solves"]))
+    print(f"trunk: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets; {a.steps} steps from the equilibrium, "
+          f"cable 0 at 0.3 N; CPU reference (scipy LU) {t_ref:.1f} s; device {wp.get_device('cuda:0').name}")
+    print("| dtype | CG tol | rel. diff. positions | rel. diff. displacement | target | pass | CG it/step | wall [s] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['dtype']} | {r['tol']:.0e} | {r['rel_positions']:.2e} | {r['rel_displacement']:.2e} | "
+              f"{r['target']:.0e} | {r['passed']} | {r['cg_iterations_per_step']:.0f} | {r['wall_s']:.1f} |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(rows, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
