@@ -20,15 +20,7 @@ import warp as wp
 import warpsoft as ws
 from warpsoft.snapshots import chirp, step_release
 
-
-def make_robot(preset):
-    mesh = ws.meshes.trunk(preset=preset)
-    robot = ws.SoftRobot(mesh, ws.Material(450e3, 0.45, 1080.0), rayleigh_mass=0.1, rayleigh_stiffness=0.1,
-                         gravity=(0, -9.81, 0))
-    robot.fix_box((-0.02, -0.02, 0.0), (0.02, 0.02, 0.02))
-    for name, pts in ws.meshes.trunk_cables(mesh):
-        robot.add_cable(pts, name=name)
-    return robot
+from bench_step import generated_trunk as make_robot  # the same trunk scene as the step benchmark
 
 
 def main(argv=None):

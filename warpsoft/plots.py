@@ -203,22 +203,24 @@ def plot_tensions(runs: dict, path, *, title: str | None = None) -> Path:
     return _save(fig, path)
 
 
-def plot_captured_energy(singular_values_v, singular_values_d, path, *, r: int | None = None,
+def plot_captured_energy(singular_values_v, singular_values_d, path, *, r=None,
                          title: str | None = None) -> Path:
     """POD: the snapshot energy captured by the first k modes, for the velocity and displacement blocks.
 
     Captured energy = ``sum_{i<=k} s_i^2 / sum_i s_i^2`` (left panel, %); the
     normalised singular values ``s_k / s_1`` (right panel, log scale). `r`
-    marks the chosen reduced order.
+    marks the chosen reduced order: one int, or (r_v, r_d).
     """
     sv = {"velocity": np.asarray(singular_values_v, dtype=np.float64).reshape(-1),
           "displacement": np.asarray(singular_values_d, dtype=np.float64).reshape(-1)}
     for k, s in sv.items():
         if s.size == 0 or not np.all(np.isfinite(s)) or np.any(s < 0) or s.max() == 0:
             raise ValueError(f"{k} singular values must be finite, non-negative and not all zero")
+    rs = dict(zip(sv, r)) if isinstance(r, (tuple, list)) else {k: r for k in sv}  # one r, or (r_v, r_d)
     fig, axes = _figure(1, 2, width=10.0, sharex=False)
     ax_e, ax_s = axes[0, 0], axes[0, 1]
     for label, s in sv.items():
+        r = rs[label]
         s = np.sort(s)[::-1]
         k = np.arange(1, len(s) + 1)
         energy = np.cumsum(s**2) / np.sum(s**2)
@@ -228,9 +230,10 @@ def plot_captured_energy(singular_values_v, singular_values_d, path, *, r: int |
         if r is not None and 1 <= r <= len(s):
             ax_e.annotate(f"{100 * energy[r - 1]:.2f}%", (r, 100 * energy[r - 1]), textcoords="offset points",
                           xytext=(6, -12 if label == "velocity" else 4), fontsize="small", color=line.get_color())
-    if r is not None:
-        for ax in (ax_e, ax_s):
-            ax.axvline(r, color="0.4", linestyle="--", linewidth=1, label=f"r = {r}" if ax is ax_e else None)
+        if r is not None:
+            for ax in (ax_e, ax_s):
+                ax.axvline(r, color=line.get_color(), linestyle="--", linewidth=1,
+                           label=f"r = {r} ({label})" if ax is ax_e else None)
     ax_e.set_xlabel("number of modes k")
     ax_e.set_ylabel("captured energy [%]")
     ax_e.set_title("Captured snapshot energy")

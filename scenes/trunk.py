@@ -1,0 +1,260 @@
+"""The paper's trunk experiment (Thieffry et al., ECC 2018, sections III-C and IV-C).
+
+A cable-driven trunk (SoftRobots-like, 195 mm, 8 cables) is linearised at its
+static equilibrium under gravity, reduced by structure-preserving POD
+(r = 3 + 3 by default, as the paper), and controlled by reduced state feedback
+u = u0 + L xi_r whose stability is proven on the full-order linear model. It
+starts from a deformed shape (the equilibrium with a cable pulled, then
+released) and returns to the equilibrium. Runs, all from the same start:
+
+    open_loop      u = u0
+    energy         the energy design (eq. 31): certified V' <= 0 (added damping)
+    extended       Theorem 2 (eq. 37) at the backed-off largest decay
+    extended_lqr   the gain Theorem 2 certifies nearest a reduced LQR gain
+    lqr            the reduced LQR gain itself (no guarantee; a baseline)
+
+Outputs in --out: metrics.json, PNG figures (the analogues of the paper's
+figures 3-8), one USD file per run, and a printed summary table.
+
+    python scenes/trunk.py [--device cpu] [--out out/trunk] [--duration 10]
+    warpsoft run scenes/trunk.py --mesh ../shared/meshes/softrobots-trunk/trunk.vtk
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import warpsoft as ws
+from warpsoft import metrics, plots
+from warpsoft import usd as wsusd
+from warpsoft.controller import design_controller, lqr_gain
+from warpsoft.feedback import StateFeedback
+
+RUNS = ("open_loop", "energy", "extended", "extended_lqr", "lqr")
+QUICK_RESOLUTION = (2, 12)  # (n_radial, n_axial) of the --quick trunk
+
+
+def parser():
+    p = argparse.ArgumentParser(prog="trunk", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", help="Warp device: cpu (default) or cuda:0")
+    p.add_argument("--out", default="out/trunk", help="output folder (created)")
+    p.add_argument("--duration", type=float, default=10.0, help="simulated time of each run [s]")
+    p.add_argument("--dt", type=float, default=0.01, help="time step [s]")
+    p.add_argument("--mesh", default=None, help="a volume mesh (.vtk/.vtu/.msh/.mesh) instead of the generated trunk")
+    p.add_argument("--scale", type=float, default=None,
+                   help="factor to metres for --mesh (default: 1e-3 if the mesh is larger than 5 units, else 1)")
+    p.add_argument("--cables", default=None, help="JSON of cable routings {name: {all_points, indices_used}} [mesh units]")
+    p.add_argument("--preset", default="softrobots", help="generated trunk resolution: softrobots (~700 nodes) or paper (~1550)")
+    p.add_argument("--r-v", type=int, default=3, help="POD velocity modes")
+    p.add_argument("--r-d", type=int, default=3, help="POD displacement modes")
+    p.add_argument("--release-cable", type=int, default=0, help="cable pulled for the initial shape")
+    p.add_argument("--release-tension", type=float, default=0.3, help="its extra tension [N]")
+    p.add_argument("--pretension", type=float, default=0.0, help="u0 on every cable [N] (linearisation point)")
+    p.add_argument("--pull-only", action="store_true", help="clamp tensions at 0 (cables only pull)")
+    p.add_argument("--snapshot-amplitude", type=float, default=0.2, help="tension amplitude of the POD excitations [N]")
+    p.add_argument("--fps", type=float, default=30.0, help="USD frame rate")
+    p.add_argument("--quick", action="store_true", help="a small, fast version (coarse mesh, short snapshots)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def build_robot(args) -> ws.SoftRobot:
+    """The trunk: generated (default) or loaded from --mesh; SoftRobots' material and solver facts."""
+    if args.mesh:
+        mesh = ws.TetMesh.load(args.mesh, scale=1.0)
+        scale = args.scale
+        if scale is None:
+            scale = 1e-3 if np.ptp(mesh.nodes, axis=0).max() > 5.0 else 1.0
+            if scale != 1.0:
+                print(f"# {args.mesh}: extent {np.ptp(mesh.nodes, axis=0).max():.4g} units, taken as millimetres "
+                      "(pass --scale to override)")
+        mesh = ws.TetMesh.load(args.mesh, scale=scale)
+    else:
+        scale = 1.0
+        mesh = ws.meshes.trunk(resolution=QUICK_RESOLUTION) if args.quick else ws.meshes.trunk(preset=args.preset)
+    robot = ws.SoftRobot(mesh, ws.Material(young=450e3, poisson=0.45, density=1080.0),
+                         rayleigh_mass=0.1, rayleigh_stiffness=0.1, gravity=(0.0, -9.81, 0.0))
+    robot.fix_box(lo=(-0.02, -0.02, 0.0), hi=(0.02, 0.02, 0.02))
+    if args.cables:
+        for name, c in json.loads(Path(args.cables).read_text()).items():
+            pts = np.asarray(c["all_points"], dtype=float)[c.get("indices_used", slice(None))] * scale
+            robot.add_cable(pts, name=name)
+    else:
+        lo, hi = mesh.bounds()
+        for name, pts in ws.meshes.trunk_cables(length=float(hi[2] - lo[2]), check=False):
+            robot.add_cable(pts, name=name)
+    return robot
+
+
+def _x_history(tr, lin):
+    """(T, n) velocity and displacement histories on the free DOFs."""
+    T = len(tr.times)
+    v = tr.velocities.reshape(T, -1)[:, lin.free_dofs]
+    d = (tr.positions.reshape(T, -1) - lin.q0[None])[:, lin.free_dofs]
+    return v, d
+
+
+def _energy_V(ctrl_eps, lin, v, d):
+    """V(x) = x^T P_eps x of Theorem 2 (eps = 0: twice the energy, eq. 24) along (T, n) histories."""
+    e = ctrl_eps
+    Mv, Md = (lin.M @ v.T).T, (lin.M @ d.T).T
+    Kd, Dd = (lin.K @ d.T).T, (lin.D @ d.T).T
+    return np.einsum("ti,ti->t", v, (1 + e) * Mv + e * Md) + np.einsum("ti,ti->t", d, e * Mv + (1 + e) * Kd + e * Dd)
+
+
+def run_experiment(args, log=print):
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    progress = not args.no_progress
+    timings = {}
+    t0 = time.perf_counter()
+    robot = build_robot(args)
+    m = robot.num_cables
+    u0 = np.full(m, args.pretension)
+    lin = robot.linearize(u0)
+    timings["linearize_s"] = time.perf_counter() - t0
+    log(f"trunk: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets, {m} cables, "
+        f"n = {lin.n} free DOFs ({2 * lin.n} states), total mass {robot.total_mass_kg * 1e3:.1f} g")
+
+    t = time.perf_counter()
+    amp = args.snapshot_amplitude
+    if args.quick:
+        from warpsoft.snapshots import chirp, step_release
+        exc = [step_release(args.release_cable, m, amp, 0.5, 0.5), chirp(m, amp, duration=1.0)]
+    else:
+        exc = None
+    lo = 0.0 if args.pull_only else -np.inf
+    snaps = ws.collect_snapshots(robot, lin, excitations=exc, amplitude=amp, bounds=(lo, np.inf), dt=args.dt,
+                                 device=args.device, progress=progress)
+    proj = ws.pod(snaps, r_v=args.r_v, r_d=args.r_d)
+    timings["snapshots_s"] = time.perf_counter() - t
+
+    designs = {}
+    t = time.perf_counter()
+    designs["lqr"] = lqr_gain(lin, proj, check=False)
+    designs["lqr"].u0 = u0
+    timings["lmi_lqr_s"] = time.perf_counter() - t
+    lqr_L = designs["lqr"].L
+    t = time.perf_counter()
+    # (31): the certified added damping nearest the LQR gain's velocity part (L = 0 also certifies V' <= 0)
+    designs["energy"] = design_controller(lin, proj, lyapunov="energy", objective="nearest", target=lqr_L, u0=u0)
+    timings["lmi_energy_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    designs["extended"] = design_controller(lin, proj, lyapunov="extended", decay="max", u0=u0)
+    timings["lmi_extended_s"] = time.perf_counter() - t
+    eps = designs["extended"].eps
+    t = time.perf_counter()
+    designs["extended_lqr"] = design_controller(lin, proj, lyapunov="extended", eps=eps, decay="max",
+                                                objective="nearest", target=lqr_L, u0=u0)
+    timings["lmi_extended_lqr_s"] = time.perf_counter() - t
+    ol_rate = ws.open_loop_decay(lin, eps)
+
+    # the start: the equilibrium with one cable pulled, then released
+    u_pull = u0.copy()
+    u_pull[args.release_cable] += args.release_tension
+    q_start = robot.equilibrium(u_pull, guess=lin.q0.reshape(-1, 3)).positions
+
+    trajs, results = {}, {}
+    for name in RUNS:
+        sim = ws.Simulator(robot, dt=args.dt, device=args.device, pull_only=args.pull_only,
+                           initial_positions=q_start)
+        if name == "open_loop":
+            source = u0
+        else:
+            c = designs[name]
+            source = StateFeedback(sim, c.L, c.Wv, c.Wd, lin.free_dofs, lin.q0, u0)
+        t = time.perf_counter()
+        tr = sim.run(args.duration, tensions=source, progress=progress)
+        wall = time.perf_counter() - t
+        trajs[name] = tr
+        v, d = _x_history(tr, lin)
+        s = metrics.summary(tr.times, d, v, tr.tensions, u0=u0)
+        if name == "open_loop":
+            cert = dict(kind=f"open loop, extended V (eq. 32) at eps = {eps:.4g}", lam=ol_rate, verified=True)
+        else:
+            cc = designs[name].certificate
+            cert = dict(kind=cc.kind, lam=cc.lam, verified=bool(cc.verified), method=cc.method, margin=cc.margin)
+        saturated = tr.info.get("saturated_steps", 0) + tr.info.get("clamped_steps", 0)
+        usd_path = out / f"{name}.usdc"
+        wsusd.write(tr, usd_path, fps=args.fps, name="trunk")
+        results[name] = dict(
+            settling_time_s=s["settling_time_s"], settled=s["settled"], overshoot=s["overshoot"],
+            oscillations=s["oscillations"], peak_abs_u_N=s.get("peak_abs_u_N"), mean_abs_u_N=s.get("mean_abs_u_N"),
+            peak_abs_du_N=s.get("peak_abs_du_N"), mean_abs_du_N=s.get("mean_abs_du_N"),
+            certified_decay=cert["lam"], certificate_verified=cert["verified"], certificate=cert,
+            certificate_applies=bool(cert["verified"] and saturated == 0), limit_active_steps=int(saturated),
+            negative_tension_steps=int(tr.info.get("negative_tension_steps", 0)),
+            gain_norm=0.0 if name == "open_loop" else float(np.linalg.norm(designs[name].L)),
+            lmi_wall_s=timings.get(f"lmi_{name}_s", 0.0), simulation_wall_s=wall, usd=str(usd_path),
+            V0=None, d0_norm_m=s["d0_norm_m"], final_d_norm_m=s["final_d_norm_m"],
+        )
+        Vt = _energy_V(eps, lin, v, d)
+        results[name]["V0"] = float(Vt[0])
+        results[name]["V_final_over_V0"] = float(Vt[-1] / Vt[0])
+        log(f"  {name:13s} settles in {s['settling_time_s']:6.2f} s ({wall:.1f} s wall)")
+
+    # figures
+    runs_plot = {}
+    for name, tr in trajs.items():
+        v, d = _x_history(tr, lin)
+        runs_plot[name] = dict(times=tr.times, d_norm=np.linalg.norm(d, axis=1), v_norm=np.linalg.norm(v, axis=1),
+                               xi_v=v @ proj.Wv, xi_d=d @ proj.Wd, tensions=tr.tensions)
+    # the uncertified LQR baseline may leave the linear regime (its full-order loop can be
+    # unstable): it is in metrics.json, and in the figures only if it stayed bounded
+    shown = {k: r for k, r in runs_plot.items()
+             if k != "lqr" or r["d_norm"].max() <= 2 * runs_plot["open_loop"]["d_norm"].max()}
+    plots.plot_norms(shown, out / "norms.png", log=True)
+    plots.plot_reduced_states(shown, out / "reduced_states.png")
+    plots.plot_tensions(shown, out / "tensions.png")
+    plots.plot_captured_energy(proj.singular_values_v, proj.singular_values_d, out / "captured_energy.png", r=(args.r_v, args.r_d))
+
+    summary = dict(
+        runs=results,
+        model=dict(nodes=robot.num_nodes, tets=robot.mesh.num_tets, cables=m, n=lin.n, states=2 * lin.n,
+                   r_v=args.r_v, r_d=args.r_d, mesh=args.mesh or f"ws.meshes.trunk(preset={args.preset!r})",
+                   dt=args.dt, duration=args.duration, device=args.device, u0=u0.tolist(),
+                   release=dict(cable=robot.cables[args.release_cable].name, tension=args.release_tension)),
+        lmi=dict(eps=eps, open_loop_decay=ol_rate, unknowns=int(m * (args.r_v + args.r_d)),
+                 max_decay=designs["extended"].info.get("max_decay"),
+                 eps_choice=designs["extended"].info.get("eps_choice")),
+        pod=dict(captured_energy=[float(c) for c in proj.captured_energy()]),
+        timings=timings,
+    )
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    table = summary_table(results)
+    log(table)
+    log(f"outputs in {out}/: metrics.json, norms.png, reduced_states.png, tensions.png, captured_energy.png, *.usdc")
+    return summary
+
+
+def _json_default(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return str(x)
+
+
+def summary_table(results) -> str:
+    head = f"{'run':14s} {'settle [s]':>10s} {'overshoot':>9s} {'osc.':>5s} {'peak|du| [N]':>12s} " \
+           f"{'certified lambda':>16s} {'verified':>8s}"
+    lines = [head, "-" * len(head)]
+    for name, r in results.items():
+        lam = r["certified_decay"]
+        lines.append(f"{name:14s} {r['settling_time_s']:10.2f} {r['overshoot']:9.3f} {r['oscillations']:5d} "
+                     f"{(r['peak_abs_du_N'] or 0.0):12.4f} {('%.4g' % lam) if lam is not None else 'none':>16s} "
+                     f"{str(r['certificate_verified']):>8s}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    args = parser().parse_args(argv)
+    return run_experiment(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""A small version of the whole pipeline (coarse trunk, short runs) on the CPU:
+linearise, POD from nonlinear snapshots, certified designs, the closed loop in
+the nonlinear simulation, and the scene script end to end."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import warpsoft as ws
+from warpsoft.snapshots import chirp, step_release
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def coarse():
+    mesh = ws.meshes.trunk(resolution=(2, 12))
+    robot = ws.SoftRobot(mesh, ws.Material(450e3, 0.45, 1080.0), rayleigh_mass=0.1, rayleigh_stiffness=0.1,
+                         gravity=(0.0, -9.81, 0.0))
+    robot.fix_box((-0.02, -0.02, 0.0), (0.02, 0.02, 0.02))
+    for name, pts in ws.meshes.trunk_cables(mesh):
+        robot.add_cable(pts, name=name)
+    lin = robot.linearize()
+    m = robot.num_cables
+    snaps = ws.collect_snapshots(robot, lin, excitations=[step_release(0, m, 0.2, 0.5, 0.5), chirp(m, 0.2, 1.0)],
+                                 progress=False)
+    proj = ws.pod(snaps, 3, 3)
+    return robot, lin, proj
+
+
+def V_of(lin, eps, v, d):
+    Mv, Md, Kd, Dd = lin.M @ v, lin.M @ d, lin.K @ d, lin.D @ d
+    return v @ ((1 + eps) * Mv + eps * Md) + d @ (eps * Mv + (1 + eps) * Kd + eps * Dd)
+
+
+def test_nonlinear_closed_loop_follows_the_certified_decay(coarse):
+    robot, lin, proj = coarse
+    ctrl = ws.design_controller(lin, proj, lyapunov="extended")
+    lam = ctrl.certificate.lam
+    assert ctrl.certificate.verified and lam > 0
+    # a small initial deformation, where the linear model holds
+    u = np.zeros(robot.num_cables)
+    u[0] = 0.01
+    q_start = robot.equilibrium(u, guess=lin.q0.reshape(-1, 3)).positions
+    dt = 0.01
+    sim = ws.Simulator(robot, dt=dt, initial_positions=q_start)
+    fb = ws.StateFeedback(sim, ctrl.L, ctrl.Wv, ctrl.Wd, lin.free_dofs, lin.q0, ctrl.u0)
+    tr = sim.run(2.0, tensions=fb)
+    T = len(tr.times)
+    v = tr.velocities.reshape(T, -1)[:, lin.free_dofs]
+    d = (tr.positions.reshape(T, -1) - lin.q0)[:, lin.free_dofs]
+    V = np.array([V_of(lin, ctrl.eps, v[k], d[k]) for k in range(T)])
+    bound = V[0] * np.exp(-lam * tr.times)
+    # tolerance: 10% for the nonlinearity and backward Euler's (1 + lam h)^-k in place of exp(-lam t)
+    assert np.all(V <= 1.10 * bound), np.max(V / bound)
+    assert V[-1] < V[0]
+
+
+def test_energy_design_certifies_added_damping(coarse):
+    robot, lin, proj = coarse
+    ctrl = ws.design_controller(lin, proj, lyapunov="energy")
+    assert ctrl.certificate.verified
+    assert np.abs(ctrl.L_d).max() == 0.0  # eq. (31) forces L_d = 0
+    assert ctrl.certificate.lam == 0.0
+
+
+def test_scene_runs_end_to_end(tmp_path):
+    out = tmp_path / "trunk"
+    cmd = [sys.executable, str(ROOT / "scenes" / "trunk.py"), "--quick", "--duration", "1.0", "--out", str(out),
+           "--no-progress"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["runs"]) == {"open_loop", "energy", "extended", "extended_lqr", "lqr"}
+    for name, r in metrics["runs"].items():
+        assert Path(r["usd"]).exists()
+        for key in ("settling_time_s", "overshoot", "oscillations", "certified_decay", "certificate_verified"):
+            assert key in r
+        if name in ("energy", "extended", "extended_lqr"):
+            assert r["certificate_verified"] is True
+    assert metrics["runs"]["lqr"]["certificate_verified"] is False
+    for png in ("norms.png", "reduced_states.png", "tensions.png", "captured_energy.png"):
+        assert (out / png).stat().st_size > 1000
+    assert "settle" in res.stdout

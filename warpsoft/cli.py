@@ -1,0 +1,110 @@
+"""The `warpsoft` command (also `python -m warpsoft`).
+
+    warpsoft run SCENE.py [scene options]        run a scene script (its main(argv))
+    warpsoft linearize SCENE.py -o model.npz     linear model of the scene's robot (.npz or .mat)
+    warpsoft design model.npz proj.npz -o ctrl.npz [--lyapunov extended|energy] [--decay max|RATE]
+    warpsoft export-usd traj.npz out.usda [--fps 60]
+
+Each verb has --help. A scene script defines `main(argv)` and, for
+`linearize`, `parser()` and `build_robot(args)` (see scenes/trunk.py).
+"""
+from __future__ import annotations
+
+import argparse
+import runpy
+import sys
+from pathlib import Path
+
+
+def _load_scene(path):
+    p = Path(path)
+    if not p.is_file():
+        raise SystemExit(f"warpsoft: scene script {path!r} not found")
+    return runpy.run_path(str(p), run_name="warpsoft_scene")
+
+
+def cmd_run(args, rest):
+    scene = _load_scene(args.scene)
+    if "main" not in scene:
+        raise SystemExit(f"warpsoft run: {args.scene} defines no main(argv)")
+    scene["main"](rest)
+
+
+def cmd_linearize(args, rest):
+    scene = _load_scene(args.scene)
+    if "build_robot" not in scene or "parser" not in scene:
+        raise SystemExit(f"warpsoft linearize: {args.scene} must define parser() and build_robot(args)")
+    sargs = scene["parser"]().parse_args(rest)
+    robot = scene["build_robot"](sargs)
+    u0 = None if args.pretension is None else [args.pretension] * robot.num_cables
+    lin = robot.linearize(u0)
+    out = Path(args.output)
+    if out.suffix == ".mat":
+        lin.to_mat(out)
+    else:
+        lin.save(out)
+    print(f"linear model: n = {lin.n} free DOFs, m = {lin.m} cables -> {out}")
+
+
+def cmd_design(args, rest):
+    import numpy as np
+
+    from .controller import design_controller
+    from .linear_model import LinearModel
+    from .reduction import Projection
+
+    lin = LinearModel.load(args.model)
+    proj = Projection.load(args.projection)
+    decay = args.decay if args.decay == "max" else float(args.decay)
+    ctrl = design_controller(lin, proj, lyapunov=args.lyapunov, eps=args.eps, decay=decay, u0=lin.u0)
+    ctrl.save(args.output)
+    c = ctrl.certificate
+    print(f"{c.kind}: lambda = {c.lam:.6g}, verified = {c.verified} ({c.method}); ||L|| = {np.linalg.norm(ctrl.L):.4g}"
+          f" -> {args.output}")
+
+
+def cmd_export_usd(args, rest):
+    from . import usd
+    from .trajectory import Trajectory
+
+    tr = Trajectory.load(args.trajectory)
+    path = usd.write(tr, args.output, fps=args.fps)
+    print(f"{tr.num_frames} samples over {tr.duration:.3g} s -> {path}")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap = argparse.ArgumentParser(prog="warpsoft", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="verb", required=True)
+    p = sub.add_parser("run", help="run a scene script", add_help=False)
+    p.add_argument("scene")
+    p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("linearize", help="write the linear model of a scene's robot (.npz or .mat)")
+    p.add_argument("scene")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--pretension", type=float, default=None, help="u0 on every cable [N]")
+    p.set_defaults(fn=cmd_linearize)
+    p = sub.add_parser("design", help="design a certified controller from a linear model and a projection")
+    p.add_argument("model")
+    p.add_argument("projection")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--lyapunov", choices=["extended", "energy"], default="extended")
+    p.add_argument("--eps", type=float, default=None)
+    p.add_argument("--decay", default="max")
+    p.set_defaults(fn=cmd_design)
+    p = sub.add_parser("export-usd", help="export a saved trajectory (.npz) to USD (.usda/.usdc)")
+    p.add_argument("trajectory")
+    p.add_argument("output")
+    p.add_argument("--fps", type=float, default=60.0)
+    p.set_defaults(fn=cmd_export_usd)
+    if argv and argv[0] == "run" and len(argv) > 1 and argv[1] not in ("-h", "--help"):
+        args = ap.parse_args(argv[:2])
+        return args.fn(args, argv[2:])
+    args, rest = ap.parse_known_args(argv)
+    if rest and args.verb != "linearize":
+        ap.error(f"unrecognized arguments: {' '.join(rest)}")
+    return args.fn(args, rest)
+
+
+if __name__ == "__main__":
+    main()
