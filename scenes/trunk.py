@@ -55,6 +55,9 @@ def parser():
     p.add_argument("--release-tension", type=float, default=0.3, help="its extra tension [N]")
     p.add_argument("--pretension", type=float, default=0.0, help="u0 on every cable [N] (linearisation point)")
     p.add_argument("--pull-only", action="store_true", help="clamp tensions at 0 (cables only pull)")
+    p.add_argument("--pod-inner-product", default="mass", choices=["mass", "euclidean"],
+                   help="POD inner product: mass-weighted (default: its Galerkin reduced model is stable on the "
+                        "trunk, which the reduced LQR baseline needs) or euclidean (the paper's plain POD)")
     p.add_argument("--snapshot-amplitude", type=float, default=0.2, help="tension amplitude of the POD excitations [N]")
     p.add_argument("--fps", type=float, default=30.0, help="USD frame rate")
     p.add_argument("--quick", action="store_true", help="a small, fast version (coarse mesh, short snapshots)")
@@ -130,7 +133,8 @@ def run_experiment(args, log=print):
     lo = 0.0 if args.pull_only else -np.inf
     snaps = ws.collect_snapshots(robot, lin, excitations=exc, amplitude=amp, bounds=(lo, np.inf), dt=args.dt,
                                  device=args.device, progress=progress)
-    proj = ws.pod(snaps, r_v=args.r_v, r_d=args.r_d)
+    proj = ws.pod(snaps, r_v=args.r_v, r_d=args.r_d, inner_product=args.pod_inner_product,
+                  M=lin.M if args.pod_inner_product == "mass" else None)
     timings["snapshots_s"] = time.perf_counter() - t
 
     designs = {}
@@ -221,7 +225,7 @@ def run_experiment(args, log=print):
         lmi=dict(eps=eps, open_loop_decay=ol_rate, unknowns=int(m * (args.r_v + args.r_d)),
                  max_decay=designs["extended"].info.get("max_decay"),
                  eps_choice=designs["extended"].info.get("eps_choice")),
-        pod=dict(captured_energy=[float(c) for c in proj.captured_energy()]),
+        pod=dict(inner_product=args.pod_inner_product, captured_energy=[float(c) for c in proj.captured_energy()]),
         timings=timings,
     )
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=_json_default))

@@ -176,13 +176,28 @@ def main(argv=None):
                     help="synthetic beam nodes nx ny nz (default 9288 states)")
     ap.add_argument("--no-lqr", action="store_true")
     ap.add_argument("--skip-model", action="store_true", help="part 1 only")
+    ap.add_argument("--trunk", default=None, metavar="PRESET",
+                    help="part 2 on the generated trunk (e.g. 'paper': ~1550 nodes), POD 3+3 from nonlinear "
+                         "snapshots (their simulation is not timed)")
     args = ap.parse_args(argv)
     solver = args.solver or lmi._sdp_solver()
     if not args.skip_full:
         part1(args.sizes, args.repeats, solver, args.full_max)
     if args.skip_model:
         return
-    if args.model:
+    if args.trunk:
+        import warpsoft as ws
+        from bench_step import generated_trunk
+        from warpsoft.snapshots import chirp, step_release
+        robot = generated_trunk(args.trunk)
+        lin = robot.linearize()
+        m = robot.num_cables
+        snaps = ws.collect_snapshots(robot, lin, progress=False, excitations=[
+            step_release(c, m, 0.2, 0.5, 0.5) for c in range(m)] + [chirp(m, 0.2, 2.0)])
+        proj = ws.pod(snaps, 3, 3)
+        print(f"trunk preset {args.trunk!r}: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets, "
+              f"{snaps.num_snapshots} snapshots")
+    elif args.model:
         lin, proj = load_model(args.model)
     else:
         from lmi_systems import tet_beam
