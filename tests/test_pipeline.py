@@ -36,7 +36,7 @@ def V_of(lin, eps, v, d):
     return v @ ((1 + eps) * Mv + eps * Md) + d @ (eps * Mv + (1 + eps) * Kd + eps * Dd)
 
 
-def test_nonlinear_closed_loop_follows_the_certified_decay(coarse):
+def test_nonlinear_closed_loop_follows_the_certified_decay(coarse, tmp_path):
     robot, lin, proj = coarse
     ctrl = ws.design_controller(lin, proj, lyapunov="extended")
     lam = ctrl.certificate.lam
@@ -47,8 +47,7 @@ def test_nonlinear_closed_loop_follows_the_certified_decay(coarse):
     q_start = robot.equilibrium(u, guess=lin.q0.reshape(-1, 3)).positions
     dt = 0.01
     sim = ws.Simulator(robot, dt=dt, initial_positions=q_start)
-    fb = ws.StateFeedback(sim, ctrl.L, ctrl.Wv, ctrl.Wd, lin.free_dofs, lin.q0, ctrl.u0)
-    tr = sim.run(2.0, tensions=fb)
+    tr = sim.run(2.0, tensions=ctrl)  # the controller runs as a per-step device kernel
     T = len(tr.times)
     v = tr.velocities.reshape(T, -1)[:, lin.free_dofs]
     d = (tr.positions.reshape(T, -1) - lin.q0)[:, lin.free_dofs]
@@ -57,6 +56,12 @@ def test_nonlinear_closed_loop_follows_the_certified_decay(coarse):
     # tolerance: 10% for the nonlinearity and backward Euler's (1 + lam h)^-k in place of exp(-lam t)
     assert np.all(V <= 1.10 * bound), np.max(V / bound)
     assert V[-1] < V[0]
+    # the saved controller runs the same closed loop
+    ctrl.save(tmp_path / "ctrl.npz")
+    again = ws.Controller.load(tmp_path / "ctrl.npz")
+    np.testing.assert_array_equal(again.free_dofs, lin.free_dofs)
+    sim.reset(q_start)
+    np.testing.assert_allclose(sim.run(0.1, tensions=again).positions[-1], tr.positions[10], rtol=0, atol=1e-12)
 
 
 def test_energy_design_certifies_added_damping(coarse):
@@ -85,3 +90,22 @@ def test_scene_runs_end_to_end(tmp_path):
     for png in ("norms.png", "reduced_states.png", "tensions.png", "captured_energy.png"):
         assert (out / png).stat().st_size > 1000
     assert "settle" in res.stdout
+
+
+def test_reduced_tip_response_converges_with_r(coarse):
+    """The cable-to-tip step response of the mass-POD reduced model approaches the full linear
+    model's as r grows (the trunk's r = 6 error is reported in BENCHMARKS.md)."""
+    robot, lin, _ = coarse
+    m = robot.num_cables
+    snaps = ws.collect_snapshots(robot, lin, progress=False,
+                                 excitations=[step_release(c, m, 0.2, 0.5, 0.5) for c in range(m)])
+    t = np.arange(0.0, 2.0, 0.01)
+    y = lin.step_response(t, amplitude=0.1).y
+    errs = []
+    for r in (1, 3, 6):
+        red = ws.pod(snaps, r, r, inner_product="mass", M=lin.M).reduce(lin)
+        errs.append(np.linalg.norm(red.step_response(t, amplitude=0.1, method="trapezoid").y - y) / np.linalg.norm(y))
+    # POD is optimal for the snapshots, not for this response: the error falls by an order of
+    # magnitude from r = 1, not necessarily monotonically beyond (measured 0.98, 0.049, 0.057)
+    assert max(errs[1], errs[2]) < 0.1 * errs[0], errs
+    assert errs[2] < 0.1, errs

@@ -112,6 +112,19 @@ class Controller:
     certificate: Certificate
     lyapunov: str = "extended"
     info: dict = field(default_factory=dict)
+    free_dofs: np.ndarray | None = None  # the linear model's free DOFs (3 * node + axis)
+    q_eq: np.ndarray | None = None  # (3N,) equilibrium positions [m] where the model was linearised
+
+    def feedback_for(self, simulator, implicit=True, u_min=-np.inf, u_max=np.inf):
+        """The per-step device feedback of this controller in `simulator` (so that
+        ``simulator.run(T, tensions=ctrl)`` runs the closed loop); see warpsoft.feedback."""
+        from .feedback import StateFeedback
+
+        if self.free_dofs is None or self.q_eq is None:
+            raise ValueError("this controller does not know its linear model's free_dofs and q0 (it was designed "
+                             "from a model without them); build ws.StateFeedback(sim, L, Wv, Wd, free_dofs, q0, u0)")
+        return StateFeedback(simulator, self.L, self.Wv, self.Wd, self.free_dofs, self.q_eq, self.u0,
+                             u_min=u_min, u_max=u_max, implicit=implicit)
 
     @property
     def W(self):
@@ -158,6 +171,8 @@ class Controller:
     def save(self, path):
         np.savez(path, L=self.L, Vv=self.Vv, Vd=self.Vd, Wv=self.Wv, Wd=self.Wd, u0=self.u0,
                  decay=np.nan if self.decay is None else self.decay, eps=self.eps,
+                 free_dofs=np.zeros(0, int) if self.free_dofs is None else self.free_dofs,
+                 q_eq=np.zeros(0) if self.q_eq is None else self.q_eq,
                  meta=json.dumps(_jsonable(dict(certificate=self.certificate.as_dict(),
                                                 lyapunov=self.lyapunov, info=self.info))))
 
@@ -170,7 +185,17 @@ class Controller:
         decay = float(z["decay"])
         return cls(L=z["L"], Vv=z["Vv"], Vd=z["Vd"], Wv=z["Wv"], Wd=z["Wd"], u0=z["u0"],
                    decay=None if math.isnan(decay) else decay, eps=float(z["eps"]),
-                   certificate=Certificate(**c), lyapunov=meta["lyapunov"], info=meta["info"])
+                   certificate=Certificate(**c), lyapunov=meta["lyapunov"], info=meta["info"],
+                   free_dofs=z["free_dofs"] if "free_dofs" in z.files and z["free_dofs"].size else None,
+                   q_eq=z["q_eq"] if "q_eq" in z.files and z["q_eq"].size else None)
+
+
+def _attach(ctrl, lin):
+    """Record the linear model's free DOFs and equilibrium (what the in-simulation feedback needs)."""
+    free, q0 = getattr(lin, "free_dofs", None), getattr(lin, "q0", None)
+    ctrl.free_dofs = None if free is None else np.asarray(free)
+    ctrl.q_eq = None if q0 is None else np.asarray(q0, float).ravel()
+    return ctrl
 
 
 # ----------------------------------------------------------------------------------------------
@@ -371,7 +396,7 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
         info["time_s"] = time.perf_counter() - t0
         if not cert.verified:
             raise lmi.CertificateFailed(f"the energy design failed its own check: {cert.details}")
-        return Controller(L, Vv, Vd, Wv, Wd, u0, 0.0, 0.0, cert, "energy", _jsonable(info))
+        return _attach(Controller(L, Vv, Vd, Wv, Wd, u0, 0.0, 0.0, cert, "energy", _jsonable(info)), lin)
 
     if lyapunov != "extended":
         raise ValueError(f"lyapunov must be 'extended' or 'energy', got {lyapunov!r}")
@@ -443,8 +468,8 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
     if not cert.verified:
         raise lmi.CertificateFailed(f"the designed gain failed its own check at lambda = "
                                     f"{lam_c:.6g} + {delta / 2:.3g}: {cert.details}")
-    return Controller(np.asarray(L, float), Vv, Vd, Wv, Wd, u0, float(lam_c), float(eps), cert,
-                      "extended", _jsonable(info))
+    return _attach(Controller(np.asarray(L, float), Vv, Vd, Wv, Wd, u0, float(lam_c), float(eps), cert,
+                              "extended", _jsonable(info)), lin)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -562,5 +587,5 @@ def lqr_gain(lin, proj, Q=None, R=None, check=True):
     cert = Certificate("none", 0.0, 0.0, False, method, details)
     u0 = getattr(lin, "u0", None)
     u0 = np.zeros(m) if u0 is None else np.asarray(u0, float).reshape(m)
-    return Controller(L, Vv, Vd, Wv, Wd, u0, None, 0.0, cert, "lqr",
-                      dict(Q=np.asarray(Q).tolist(), R=R.tolist()))
+    return _attach(Controller(L, Vv, Vd, Wv, Wd, u0, None, 0.0, cert, "lqr",
+                              dict(Q=np.asarray(Q).tolist(), R=R.tolist())), lin)
