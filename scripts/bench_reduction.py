@@ -19,15 +19,7 @@ import numpy as np
 import warpsoft as ws
 from warpsoft.snapshots import chirp, step_release
 
-
-def trunk_robot(preset, resolution):
-    mesh = ws.meshes.trunk(preset=preset) if resolution is None else ws.meshes.trunk(resolution=tuple(resolution))
-    robot = ws.SoftRobot(mesh, ws.Material(450e3, 0.45, 1080.0), rayleigh_mass=0.1, rayleigh_stiffness=0.1,
-                         gravity=(0, -9.81, 0))
-    robot.fix_box((-0.02, -0.02, 0.0), (0.02, 0.02, 0.02))
-    for name, pts in ws.meshes.trunk_cables(mesh):
-        robot.add_cable(pts, name=name)
-    return robot
+from bench_step import generated_trunk as trunk_robot
 
 
 def main(argv=None):

@@ -37,8 +37,9 @@ def shared_trunk():
     return robot
 
 
-def generated_trunk(preset):
-    mesh = ws.meshes.trunk(preset=preset)
+def generated_trunk(preset="softrobots", resolution=None):
+    """The generated trunk with the SoftRobots scene's material, damping, base and cables."""
+    mesh = ws.meshes.trunk(preset=preset) if resolution is None else ws.meshes.trunk(resolution=tuple(resolution))
     robot = ws.SoftRobot(mesh, ws.Material(450e3, 0.45, 1080.0), rayleigh_mass=0.1, rayleigh_stiffness=0.1,
                          gravity=(0, -9.81, 0))
     robot.fix_box((-0.02, -0.02, 0.0), (0.02, 0.02, 0.02))

@@ -1069,15 +1069,25 @@ def full_design(lin, W, eps, lam, objective="min_gain", target=None, gain_bound=
     T = G @ L @ F.T
     lt = lam + slack * abs(lam) if lam else slack
     X = PA + lt * Ph + T + T.T
+    # X << 0, or X << -t Ph for the most robust gain
+    L_val, status = _solve_gain_sdp(L, -0.5 * (X + X.T), Ph, objective, target, gain_bound, solver,
+                                    f"the full-size SDP at lambda = {lam:g}")
+    return L_val, dict(status=status, solver=solver or _sdp_solver())
+
+
+def _solve_gain_sdp(L, Y, Pnorm, objective, target, gain_bound, solver, what):
+    """Solve over gains L with the LMI Y(L) >> 0 (or Y >> t Pnorm, t maximised, for objective
+    'gain_bound'): the smallest ||L||_F or the nearest `target`, optionally ||L||_2 <= gain_bound."""
+    import cvxpy as cp
     cons = []
     if objective == "gain_bound":
         if gain_bound is None:
             raise ValueError("objective='gain_bound' needs gain_bound=")
         t = cp.Variable()
-        cons.append(0.5 * (X + X.T) << -t * Ph)
+        cons.append(Y >> t * Pnorm)
         obj = cp.Maximize(t)
     else:
-        cons.append(0.5 * (X + X.T) << 0)
+        cons.append(Y >> 0)
         if objective == "min_gain":
             obj = cp.Minimize(cp.norm(L, "fro"))
         elif objective == "nearest":
@@ -1088,11 +1098,10 @@ def full_design(lin, W, eps, lam, objective="min_gain", target=None, gain_bound=
             raise ValueError(f"unknown objective {objective!r}")
     if gain_bound is not None:
         cons.append(cp.sigma_max(L) <= gain_bound)
-    prob = cp.Problem(obj, cons)
-    status = _solve(prob, solver or _sdp_solver())
+    status = _solve(cp.Problem(obj, cons), solver or _sdp_solver())
     if L.value is None or status not in ("optimal", "optimal_inaccurate"):
-        raise LMIInfeasible(f"the full-size SDP at lambda = {lam:g} returned {status}")
-    return np.array(L.value), dict(status=status, solver=solver or _sdp_solver())
+        raise LMIInfeasible(f"{what} returned {status}")
+    return np.array(L.value), status
 
 
 def full_energy_design(lin, Wv, theta=0.05, objective="min_gain", target_v=None, gain_bound=None,
@@ -1109,25 +1118,6 @@ def full_energy_design(lin, Wv, theta=0.05, objective="min_gain", target_v=None,
     L = cp.Variable((m, rv))
     T = Gh @ L @ Fh.T
     X = 2.0 * (1.0 - theta) * Dh - T - T.T
-    cons = []
-    if objective == "gain_bound":
-        if gain_bound is None:
-            raise ValueError("objective='gain_bound' needs gain_bound=")
-        t = cp.Variable()
-        cons.append(0.5 * (X + X.T) >> t * Dh)
-        obj = cp.Maximize(t)
-    else:
-        cons.append(0.5 * (X + X.T) >> 0)
-        if objective == "min_gain":
-            obj = cp.Minimize(cp.norm(L, "fro"))
-        elif objective == "nearest":
-            obj = cp.Minimize(cp.norm(L - np.asarray(target_v, float), "fro"))
-        else:
-            raise ValueError(f"unknown objective {objective!r}")
-    if gain_bound is not None:
-        cons.append(cp.sigma_max(L) <= gain_bound)
-    prob = cp.Problem(obj, cons)
-    status = _solve(prob, solver or _sdp_solver())
-    if L.value is None or status not in ("optimal", "optimal_inaccurate"):
-        raise LMIInfeasible(f"the full-size energy LMI returned {status}")
-    return np.array(L.value), dict(status=status)
+    L_val, status = _solve_gain_sdp(L, 0.5 * (X + X.T), Dh, objective, target_v, gain_bound, solver,
+                                    "the full-size energy LMI")
+    return L_val, dict(status=status)
