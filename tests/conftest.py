@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-wp.config.quiet = True
+import warpsoft  # noqa: E402,F401  (sets Warp's log level)
+
 wp.init()
 
 # CI clones the repository next to shared/, as /work/main and /work/shared (or WARPSOFT_SHARED)

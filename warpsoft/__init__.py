@@ -8,7 +8,11 @@ SI units everywhere: m, kg, s, N, Pa.
 """
 import warp as _wp
 
-_wp.config.quiet = True
+# Warp's own logging: keep module-load timings and the init banner out of users' output
+if hasattr(_wp, "LOG_WARNING"):
+    _wp.config.log_level = _wp.LOG_WARNING
+else:  # older warp-lang
+    _wp.config.quiet = True
 
 from . import meshes, metrics, usd  # noqa: E402
 from .cable import Cable  # noqa: E402
