@@ -164,8 +164,9 @@ class Simulator:
             bar = tqdm(total=n_steps, desc="simulating", unit="step", leave=False)
         t0 = _time.perf_counter()
         its0 = self.solver.total_iterations
-        u_first = self._host_tensions(fn) if fn is not None else np.zeros(m)
-        record(u_first if fn is not None else (feedback.initial_tensions(self) if feedback is not None else u_first))
+        # exactly one of fn (host tensions) and feedback (device kernel) is set
+        u_first = self._host_tensions(fn) if fn is not None else feedback.initial_tensions(self)
+        record(u_first)
         for i in range(n_steps):
             if fn is not None:
                 u = u_first if i == 0 else self._host_tensions(fn)
