@@ -159,8 +159,8 @@ class ImplicitEuler:
             import warp.optim.linear as wla
 
             P = wla.preconditioner(m.A, "diag")
-            its, res, tol = wla.cg(m.A, self.rhs, self.dv, tol=self.tol, maxiter=self.max_iterations, M=P,
-                                   check_every=10)
+            its, res, tol = wla.cg(self._warp_operator(), self.rhs, self.dv, tol=self.tol,
+                                   maxiter=self.max_iterations, M=P, check_every=10)
             if float(res) > float(tol):
                 self._unconverged(int(its), float(res) / max(float(tol), 1e-300) * self.tol)
             return int(its)
@@ -187,6 +187,59 @@ class ImplicitEuler:
         self.dv.assign(x.reshape(-1, 3).astype(m.np_dtype))
         return count[0]
 
+    def _warp_operator(self):
+        """The step matrix for warp.optim.linear: the BSR itself, or, for a batch of robots, an
+        operator with per-robot CG scalars (batch_offsets) so the robots do not couple."""
+        m = self.model
+        if m.batch_dof_offsets is None:
+            return m.A
+        if getattr(self, "_batched_op", None) is None:
+            import warp.optim.linear as wla
+
+            A = m.A
+
+            def matvec(x, y, z, alpha, beta):
+                if z.ptr != y.ptr:
+                    wp.copy(z, y)
+                wsp.bsr_mv(A, x, z, alpha=alpha, beta=beta)
+
+            offs = m.batch_dof_offsets
+            self._batched_op = wla.LinearOperator(
+                (3 * m.num_nodes, 3 * m.num_nodes), m.scalar, m.device, matvec,
+                batch_offsets=wp.array(offs.astype(np.int32), dtype=wp.int32, device=m.device),
+                max_batch_length=int(np.diff(offs).max()))
+        return self._batched_op
+
+    def _batched_pcg(self, A, b, apply_P, x0=None):
+        """CG with per-robot scalars and convergence (a batch's robots stay independent):
+        the dot products are taken per block of `batch_dof_offsets`; a converged block stops."""
+        offs = self.model.batch_dof_offsets
+        starts = offs[:-1]
+        seg = lambda v: np.add.reduceat(v, starts)
+        rep = lambda s: np.repeat(s, np.diff(offs))
+        x = np.zeros_like(b) if x0 is None else x0.copy()
+        r = b - A @ x
+        bnorm = np.sqrt(seg(b * b))
+        active = np.sqrt(seg(r * r)) > self.tol * bnorm
+        z = apply_P(r)
+        p = z.copy()
+        rz = seg(r * z)
+        its = 0
+        while active.any() and its < self.refactor_iterations:
+            its += 1
+            Ap = A @ p
+            pAp = seg(p * Ap)
+            alpha = np.where(active, rz / np.where(pAp != 0, pAp, 1.0), 0.0)
+            x += rep(alpha) * p
+            r -= rep(alpha) * Ap
+            active &= np.sqrt(seg(r * r)) > self.tol * bnorm
+            z = apply_P(r)
+            rz_new = seg(r * z)
+            beta = np.where(active, rz_new / np.where(rz != 0, rz, 1.0), 0.0)
+            p = np.where(rep(active), z + rep(beta) * p, p)
+            rz = rz_new
+        return x, its, not active.any()
+
     def _unconverged(self, iterations, rel_residual):
         if self.unconverged_solves == 0:
             log.warning("linear solve not converged: %d iterations, relative residual %.2e above tol %.1e; "
@@ -211,10 +264,15 @@ class ImplicitEuler:
             P = spla.LinearOperator(A.shape, matvec=self._lu.solve, dtype=np.float64)
             xs, its = [], 0
             for b in bs:
-                count = [0]
-                x, info = spla.cg(A, b, rtol=self.tol, atol=0.0, maxiter=self.refactor_iterations, M=P,
-                                  callback=lambda _: count.__setitem__(0, count[0] + 1))
-                its += count[0]
+                if m.batch_dof_offsets is not None:
+                    x, k, ok = self._batched_pcg(A.tocsr(), b, self._lu.solve)
+                    its += k
+                    info = 0 if ok else 1
+                else:
+                    count = [0]
+                    x, info = spla.cg(A, b, rtol=self.tol, atol=0.0, maxiter=self.refactor_iterations, M=P,
+                                      callback=lambda _: count.__setitem__(0, count[0] + 1))
+                    its += count[0]
                 if info != 0:  # the lagged factor is too old: refactor, solve exactly
                     self._factor(A)
                     x = self._lu.solve(b)

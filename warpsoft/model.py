@@ -85,6 +85,9 @@ class Model:
         self.alpha = float(robot.rayleigh_mass)
         self.beta = float(robot.rayleigh_stiffness)
         self.polar_iterations = int(robot.polar_iterations)
+        layout = getattr(robot, "batch_layout", None)
+        # scalar-DOF offsets of independent robots in a batch (None: one robot)
+        self.batch_dof_offsets = None if layout is None else 3 * np.asarray(layout.node_offsets, dtype=np.int64)
 
         offsets, cols, rows, block_index = block_pattern(tets, N)
         self.nnzb = len(cols)

@@ -66,6 +66,7 @@ class SoftRobot:
         self.report: list[str] = list(getattr(mesh, "report", []))
         self._frozen = False
         self._host = None
+        self.batch_layout = None  # set by warpsoft.batch.batch for a joined robot
 
     # ------------------------------------------------------------------ builder
     def _check_mutable(self, what):

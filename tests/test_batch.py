@@ -1,0 +1,54 @@
+"""A batch of robots is one block-diagonal system whose robots do not couple:
+robot k of a batch follows the trajectory it follows alone."""
+import numpy as np
+import pytest
+
+import warpsoft as ws
+from warpsoft.batch import batch
+
+
+def beam(young, cells, length=0.05):
+    mesh = ws.meshes.beam(size=(length, 0.01, 0.01), cells=cells)
+    robot = ws.SoftRobot(mesh, ws.Material(young, 0.3, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
+                         gravity=(0.0, -9.81, 0.0))
+    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
+    robot.add_cable([[-0.01, 0.008, 0.005], [0.3 * length, 0.008, 0.005], [length, 0.008, 0.005]],
+                    pull_point=True, name="top")
+    return robot
+
+
+def robots():
+    # the same mesh with another material, and a different mesh
+    return [beam(2e5, (8, 2, 2)), beam(5e5, (8, 2, 2)), beam(3e5, (6, 1, 2), length=0.04)]
+
+
+@pytest.mark.parametrize("solver, tol", [("scipy-direct", None), ("scipy-lagged-lu", 1e-12), ("warp-cg", 1e-12)])
+def test_batched_robots_match_their_runs_alone(device, solver, tol):
+    if solver.startswith("scipy") and device != "cpu":
+        pytest.skip("scipy solvers run on the cpu device")
+    rs = robots()
+    tensions = [[0.2], [0.1], [0.3]]
+    alone = []
+    for r, u in zip(rs, tensions):
+        sim = ws.Simulator(r, dt=0.01, device=device, linear_solver=solver, tol=tol)
+        alone.append(sim.run(0.3, tensions=u))
+    joined, layout = batch(robots())
+    assert layout.size == 3 and joined.num_cables == 3
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=solver, tol=tol)
+    tr = sim.run(0.3, tensions=layout.join(tensions))
+    parts = layout.split(tr, rs)
+    for k, (a, b) in enumerate(zip(alone, parts)):
+        d = a.positions - a.positions[0]
+        err = np.abs(b.positions - a.positions).max() / np.abs(d).max()
+        assert err < (1e-9 if solver == "scipy-direct" else 1e-7), (k, err)
+        np.testing.assert_allclose(b.tensions, a.tensions)
+
+
+def test_batch_rejects_mixed_step_parameters():
+    a = beam(2e5, (4, 1, 1))
+    mesh = ws.meshes.beam(size=(0.05, 0.01, 0.01), cells=(4, 1, 1))
+    b = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0), rayleigh_mass=0.9)
+    with pytest.raises(ws.ModelError, match="Rayleigh"):
+        batch([a, b])
+    with pytest.raises(ws.ModelError, match="at least one"):
+        batch([])
