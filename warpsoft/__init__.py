@@ -14,7 +14,7 @@ if hasattr(_wp, "LOG_WARNING"):
 else:  # older warp-lang
     _wp.config.quiet = True
 
-from . import meshes, metrics, usd  # noqa: E402
+from . import batch, meshes, metrics, usd  # noqa: E402
 from .cable import Cable  # noqa: E402
 from .controller import (Certificate, Controller, choose_eps, design_controller, lqr_gain,  # noqa: E402
                          open_loop_decay)
