@@ -23,7 +23,7 @@ import warp as wp
 import warpsoft as ws
 from warpsoft.batch import batch
 
-from bench_step import generated_trunk
+from bench_step import generated_trunk, time_steps
 
 # key -> preset or (n_radial, n_axial, sectors) of the generated trunk: 709 nodes / 2052 tets,
 # 1577 nodes / 5103 tets, then about 20 000 and 100 000 tetrahedra
@@ -52,17 +52,12 @@ def cg_iteration_bytes(model):
     return model.nnzb * (9 * s + 4) + model.nnzb * 3 * s + n3 * s + 6 * 2 * n3 * s
 
 
-def time_steps(sim, u, steps):
-    sim.step(u)  # warm-up (kernel compilation, first factorisation)
+def warm_time_steps(sim, u, steps):
+    """One warm-up step (kernel compilation, first factorisation), then bench_step.time_steps."""
+    sim.step(u)
     wp.synchronize_device(sim.device)
-    it0 = sim.solver.total_iterations
-    ts = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        sim.step(u)
-        wp.synchronize_device(sim.device)
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), (sim.solver.total_iterations - it0) / steps
+    sec, its, _ = time_steps(sim, u, steps)
+    return sec, its
 
 
 def robot_for(key):
@@ -95,7 +90,7 @@ def main(argv=None):
         eq = robot.equilibrium()
         u = np.full(robot.num_cables, 0.05)
         sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, initial_positions=eq.positions)
-        ms, its = time_steps(sim, u, a.steps)
+        ms, its = warm_time_steps(sim, u, a.steps)
         floor = "-" if bw is None else f"{1e3 * cg_iteration_bytes(sim.model) / bw:.4f}"
         per_it = f"{1e3 * ms / its:.3f}" if its else "-"
         print(f"| ~{key} | {robot.num_nodes} | {robot.mesh.num_tets} | {sim.solver.linear_solver} | {1e3 * ms:.2f} | "
@@ -111,7 +106,7 @@ def main(argv=None):
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol,
                                initial_positions=layout.join([q_eq] * B))
-            ms, its = time_steps(sim, u, a.steps)
+            ms, its = warm_time_steps(sim, u, a.steps)
             print(f"| ~{key} | {B} | {joined.num_nodes} | {1e3 * ms:.2f} | {B / ms:.0f} | {its:.1f} |", flush=True)
 
 

@@ -48,12 +48,8 @@ def generated_trunk(preset="softrobots", resolution=None):
     return robot
 
 
-def bench(robot, eq, device, dtype, solver, steps, tol):
-    u = np.full(robot.num_cables, 0.05)
-    u[0] = 0.3
-    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver=solver, tol=tol,
-                       initial_positions=eq.positions)
-    sim.run(0.05, tensions=u)  # warm-up: kernel compilation, first factorisation
+def time_steps(sim, u, steps):
+    """Median wall time of one step [s] (device synchronised), CG iterations and factorisations per step."""
     s = sim.solver
     it0, f0 = s.total_iterations, s.factorizations
     times = []
@@ -62,8 +58,17 @@ def bench(robot, eq, device, dtype, solver, steps, tol):
         sim.step(u)
         wp.synchronize_device(sim.device)
         times.append(time.perf_counter() - t)
-    return dict(ms=1e3 * float(np.median(times)), iterations=(s.total_iterations - it0) / steps,
-                factorizations=(s.factorizations - f0) / steps, tol=s.tol)
+    return float(np.median(times)), (s.total_iterations - it0) / steps, (s.factorizations - f0) / steps
+
+
+def bench(robot, eq, device, dtype, solver, steps, tol):
+    u = np.full(robot.num_cables, 0.05)
+    u[0] = 0.3
+    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver=solver, tol=tol,
+                       initial_positions=eq.positions)
+    sim.run(0.05, tensions=u)  # warm-up: kernel compilation, first factorisation
+    sec, its, lus = time_steps(sim, u, steps)
+    return dict(ms=1e3 * sec, iterations=its, factorizations=lus, tol=sim.solver.tol)
 
 
 def main(argv=None):

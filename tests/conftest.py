@@ -22,6 +22,19 @@ def device(request):
     return request.param
 
 
+@pytest.fixture(scope="module")
+def one_blas_thread():
+    """One BLAS thread for modules of tiny dense matrices: fastest, and it avoids OpenBLAS
+    busy-waiting (10x slow-downs) when the 2 shared cores are busy."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

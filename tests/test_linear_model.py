@@ -8,17 +8,7 @@ from warpsoft.errors import ModelError
 from warpsoft.linear_model import LinearModel, position_output_matrix
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_blas_thread():
-    """The matrices here are tiny: one BLAS thread is fastest, and avoids OpenBLAS busy-waiting
-    (10x slow-downs) when the 2 shared cores are busy."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        yield
-        return
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
+pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 
 # ----------------------------------------------------------------------------- synthetic model

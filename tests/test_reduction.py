@@ -14,17 +14,7 @@ HAS_PYMOR = importlib.util.find_spec("pymor") is not None
 HAS_CONTROL = importlib.util.find_spec("control") is not None
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_blas_thread():
-    """The matrices here are tiny: one BLAS thread is fastest, and avoids OpenBLAS busy-waiting
-    (10x slow-downs) when the 2 shared cores are busy."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        yield
-        return
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
+pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 
 # ----------------------------------------------------------------------------- synthetic model

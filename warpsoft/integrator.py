@@ -140,9 +140,10 @@ class ImplicitEuler:
 
     def _block_jacobi(self, A):
         m = self.model
-        diag_pos = m.offsets_np[:-1] + np.array(
-            [np.searchsorted(m.columns_np[m.offsets_np[i]:m.offsets_np[i + 1]], i) for i in range(m.num_nodes)])
-        inv = np.linalg.inv(A.data[diag_pos])
+        if getattr(self, "_diag_pos", None) is None:  # the pattern is fixed: find the diagonal blocks once
+            rows = np.repeat(np.arange(m.num_nodes), np.diff(m.offsets_np))
+            self._diag_pos = np.flatnonzero(rows == m.columns_np)
+        inv = np.linalg.inv(A.data[self._diag_pos])
 
         def apply(x):
             return np.einsum("nij,nj->ni", inv, x.reshape(-1, 3)).ravel()

@@ -114,9 +114,9 @@ class Simulator:
         self.steps += 1
         self.time += self.dt
         if self.model.device.is_cpu:
-            self._check(self.steps - 1)
+            self._check()
 
-    def _check(self, upto):
+    def _check(self):
         bad = self.solver.failed_step()
         if bad is not None:
             raise SimulationError(
@@ -179,14 +179,14 @@ class Simulator:
                 self.step(feedback=feedback)
             if (i + 1) % record_every == 0 or i + 1 == n_steps:
                 if not self.model.device.is_cpu:
-                    self._check(self.steps)
+                    self._check()
                 record(current_u())
             if bar is not None:
                 bar.update(1)
         if bar is not None:
             bar.close()
         wp.synchronize_device(self.model.device)
-        self._check(self.steps)
+        self._check()
         wall = _time.perf_counter() - t0
         info = dict(steps=n_steps, wall_time_s=wall, device=str(self.model.device), dtype=self.model.dtype,
                     linear_solver=self.solver.linear_solver, solve_tolerance=self.solver.tol,
