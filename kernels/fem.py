@@ -280,16 +280,23 @@ def fem_kernels(scalar):
         q_out[i] = q_n[i] + h * vi
 
     @wp.kernel
-    def check_finite(v: wp.array(dtype=vec3), limit: scalar, step: int, flag: wp.array(dtype=wp.int32)):
-        """flag[0] <- the first step at which a velocity is NaN or above `limit` [m/s]."""
+    def check_finite(v: wp.array(dtype=vec3), limit: scalar, step: wp.array(dtype=wp.int32),
+                     flag: wp.array(dtype=wp.int32)):
+        """flag[0] <- the first step (the device step counter step[0]) at which a velocity is NaN
+        or above `limit` [m/s]."""
         i = wp.tid()
         s = wp.length(v[i])
         if not (s <= limit):
-            wp.atomic_min(flag, 0, step)
+            wp.atomic_min(flag, 0, step[0])
+
+    @wp.kernel
+    def advance_step(step: wp.array(dtype=wp.int32)):
+        step[0] = step[0] + 1
 
     return dict(
         vec3=vec3,
         mat33=mat33,
+        polar_rotation=polar_rotation,
         corotated_forces=corotated_forces,
         tangent_blocks=tangent_blocks,
         set_scaled=set_scaled,
@@ -299,4 +306,5 @@ def fem_kernels(scalar):
         damping_work_vector=damping_work_vector,
         update_state=update_state,
         check_finite=check_finite,
+        advance_step=advance_step,
     )

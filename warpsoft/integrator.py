@@ -22,11 +22,16 @@ on the CPU):
   `tol` like any CG solve.
 - "scipy-direct": a fresh sparse LU every solve (exact).
 - "scipy-cg": CG with a block-Jacobi preconditioner.
-- "warp-cg" (the CUDA default): warp.optim.linear CG with a diagonal
-  preconditioner; the whole step stays on the device.
+- "warp-cg" (the CUDA default): warp.optim.linear CG, preconditioned by the
+  rotated rest-shape inverse or block Jacobi (warpsoft.preconditioner); the
+  whole step stays on the device. With `device_side=True` a step makes no host
+  synchronisation at all (CG stops on a device-side test, iterations and
+  unconverged solves are counted on the device), so it can be captured in a
+  CUDA graph (Simulator(cuda_graph=...)).
 Soft robots make M + h D + h^2 K stiffness-dominated (the SoftRobots trunk at
 h = 0.01 s needs about 1700 block-Jacobi CG iterations at a relative tolerance
-of 1e-8), which is why the CPU default leans on a factorisation.
+of 1e-8), which is why the CPU default leans on a factorisation and the GPU
+one on a rotation-corrected dense inverse.
 
 Linear state feedback u = u0 + G_v v + G_q (q - q_eq) can be treated inside the
 implicit solve (`feedback=`): with u(v) linear in v_{k+1}, the system becomes
@@ -43,7 +48,10 @@ import scipy.sparse.linalg as spla
 import warp as wp
 import warp.sparse as wsp
 
+from kernels.precond import count_solve
+
 from .errors import ModelError
+from .preconditioner import PRECONDITIONERS, make_preconditioner
 
 log = logging.getLogger("warpsoft")
 
@@ -63,10 +71,18 @@ class ImplicitEuler:
             in float64, 1e-5 in float32).
         max_iterations: iteration cap of the iterative solve.
         max_speed: a node faster than this [m/s] (or NaN) means the step ran away.
+        preconditioner: of "warp-cg", one of warpsoft.preconditioner.PRECONDITIONERS
+            ("auto": the rotated rest-shape inverse up to `dense_max_dofs` DOFs per robot,
+            block Jacobi above).
+        preconditioner_storage: "float32" (default) or "float64" storage of the dense inverse.
+        dense_max_dofs: the largest robot (in DOFs) "auto" gives the dense preconditioner.
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
-                 max_speed=1.0e3, refactor_iterations=20):
+                 max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
+                 dense_max_dofs=12000):
+        if preconditioner not in PRECONDITIONERS:
+            raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
             raise ModelError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
         if linear_solver == "auto":
@@ -89,13 +105,49 @@ class ImplicitEuler:
         self.energy = wp.zeros(m.num_tets, dtype=m.scalar, device=dev)
         self.lengths = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=dev)
         self.flag = wp.array([np.iinfo(np.int32).max], dtype=wp.int32, device=dev)
+        self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)  # steps since reset_counter, on the device
+        # iterations and unconverged solves of device-side solves (read only when asked)
+        self.device_counts = wp.zeros(2, dtype=wp.int64, device=dev)
+        self.preconditioner_name = preconditioner
+        self.preconditioner_storage = preconditioner_storage
+        self.dense_max_dofs = int(dense_max_dofs)
+        self.preconditioner = None  # built by prepare(h) for warp-cg
+        self._cg = {}  # check_every -> warp.optim.linear.CG functor
         self.consistent_mass = bool(np.any(m.M.values.numpy().reshape(-1, 9)[m.block_row.numpy() != m.block_col.numpy()]))
         self.last_iterations = 0
-        self.total_iterations = 0
+        self._host_iterations = 0
+        self._host_unconverged = 0
         self.refactor_iterations = int(refactor_iterations)
         self._lu = None
         self.factorizations = 0
-        self.unconverged_solves = 0  # iterative solves that hit max_iterations above tol
+
+    @property
+    def total_iterations(self) -> int:
+        """Linear-solve iterations so far (reads the device counter: synchronises)."""
+        return self._host_iterations + int(self.device_counts.numpy()[0])
+
+    @property
+    def unconverged_solves(self) -> int:
+        """Iterative solves (per robot of a batch on the device) that hit max_iterations above tol."""
+        return self._host_unconverged + int(self.device_counts.numpy()[1])
+
+    def reset_counter(self, step=0):
+        """Set the device step counter (the step index check_finite reports)."""
+        self.step_counter.fill_(int(step))
+
+    def prepare(self, h):
+        """Build what a step of h [s] needs before it can run on the device alone (the
+        preconditioner of warp-cg, from the rest-shape matrix at this h). Synchronises;
+        a no-op once done for this h."""
+        if self.linear_solver != "warp-cg":
+            return
+        p = self.preconditioner
+        if p is not None and getattr(p, "h", h) == h:
+            return
+        self.preconditioner = make_preconditioner(self.preconditioner_name, self, h,
+                                                  dense_max_dofs=self.dense_max_dofs,
+                                                  storage=self.preconditioner_storage)
+        self._cg = {}
 
     # ---------------------------------------------------------------- pieces
     def _mass_times(self, v, out):
@@ -130,6 +182,8 @@ class ImplicitEuler:
             self.f_el, m.f_ext, self.f_c, self.Kw, self.Mv, self.Mv_n, m.fixed, S(h), S(m.alpha), self.rhs])
         wp.launch(k["project_fixed_blocks"], m.nnzb, inputs=[m.block_row, m.block_col, m.fixed, m.A.values],
                   device=dev)
+        if self.preconditioner is not None:
+            self.preconditioner.update()
 
     # ---------------------------------------------------------------- solves
     def _scipy_matrix(self):
@@ -150,21 +204,15 @@ class ImplicitEuler:
 
         return spla.LinearOperator(A.shape, matvec=apply, dtype=np.float64)
 
-    def solve(self, rhs_np_list=None):
+    def solve(self, rhs_np_list=None, device_side=False):
         """Solve A dv = rhs in place (self.dv); returns the iteration count.
 
         With `rhs_np_list` (host vectors, cpu solvers only) solves for those
-        instead and returns (solutions, iterations)."""
+        instead and returns (solutions, iterations). `device_side` (warp-cg):
+        no host synchronisation; the iterations go to `device_counts` and 0 is returned."""
         m = self.model
         if self.linear_solver == "warp-cg":
-            import warp.optim.linear as wla
-
-            P = wla.preconditioner(m.A, "diag")
-            its, res, tol = wla.cg(self._warp_operator(), self.rhs, self.dv, tol=self.tol,
-                                   maxiter=self.max_iterations, M=P, check_every=10)
-            if float(res) > float(tol):
-                self._unconverged(int(its), float(res) / max(float(tol), 1e-300) * self.tol)
-            return int(its)
+            return self._warp_solve(device_side)
         A = self._scipy_matrix()
         if self.linear_solver in ("scipy-direct", "scipy-lagged-lu"):
             return self._solve_lu(A, rhs_np_list)
@@ -187,6 +235,30 @@ class ImplicitEuler:
         x = cg(self.rhs.numpy().ravel().astype(np.float64), self.dv.numpy().ravel().astype(np.float64))
         self.dv.assign(x.reshape(-1, 3).astype(m.np_dtype))
         return count[0]
+
+    def _cg_functor(self, check_every):
+        """The CG solver state of warp.optim.linear, allocated once per check_every."""
+        cg = self._cg.get(check_every)
+        if cg is None:
+            import warp.optim.linear as wla
+
+            cg = self._cg[check_every] = wla.cg(
+                self._warp_operator(), self.rhs, self.dv, tol=self.tol, atol=0.0, maxiter=self.max_iterations,
+                M=self.preconditioner.operator, check_every=check_every, run=False)
+        return cg
+
+    def _warp_solve(self, device_side):
+        if self.preconditioner is None:
+            raise ModelError("ImplicitEuler.prepare(h) must run before a warp-cg solve")
+        if device_side:
+            its, r_sq, atol_sq = self._cg_functor(0)()
+            wp.launch(count_solve, atol_sq.shape[0], device=self.model.device,
+                      inputs=[its, r_sq, atol_sq, self.device_counts])
+            return 0
+        its, res, tol = self._cg_functor(10)()
+        if float(res) > float(tol):
+            self._unconverged(int(its), float(res) / max(float(tol), 1e-300) * self.tol)
+        return int(its)
 
     def _warp_operator(self):
         """The step matrix for warp.optim.linear: the BSR itself, or, for a batch of robots, an
@@ -242,10 +314,10 @@ class ImplicitEuler:
         return x, its, not active.any()
 
     def _unconverged(self, iterations, rel_residual):
-        if self.unconverged_solves == 0:
+        if self._host_unconverged == 0:
             log.warning("linear solve not converged: %d iterations, relative residual %.2e above tol %.1e; "
                         "raise max_iterations or loosen tol", iterations, rel_residual, self.tol)
-        self.unconverged_solves += 1
+        self._host_unconverged += 1
 
     def _factor(self, A):
         self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
@@ -284,15 +356,24 @@ class ImplicitEuler:
         return xs, its
 
     # ---------------------------------------------------------------- step
-    def step(self, state_in, state_out, control, dt, step_index=0, feedback=None):
+    def step(self, state_in, state_out, control, dt, feedback=None, device_side=False):
         """Advance state_in by dt [s] into state_out under control.tensions [N].
 
         `feedback` (optional): an object with `update_tensions(q, v, h, tensions)`
         (a device-side kernel launch writing u) and, for the implicit treatment,
-        `woodbury(solver, h)`. Returns the linear-solve iteration count.
+        `implicit_solve(solver, h)`. `device_side=True` (warp-cg, no implicit
+        feedback): the step launches device work only, no host synchronisation,
+        so that it can be captured in a CUDA graph; call `prepare(dt)` first.
+        Returns the linear-solve iteration count (0 when device_side: see total_iterations).
         """
         m, k, dev = self.model, self.model.kernels, self.model.device
         h = float(dt)
+        implicit_fb = feedback is not None and getattr(feedback, "implicit", False)
+        if device_side and (self.linear_solver != "warp-cg" or implicit_fb):
+            raise ModelError("a device-side step needs linear_solver='warp-cg' and no implicit feedback "
+                             f"(got {self.linear_solver!r}{', implicit feedback' if implicit_fb else ''}); "
+                             "build the StateFeedback with implicit=False to capture the controller")
+        self.prepare(h)
         wp.copy(self.v_k, state_in.v)
         wp.copy(self.y, state_in.q)
         its = 0
@@ -300,22 +381,24 @@ class ImplicitEuler:
             if feedback is not None:
                 feedback.update_tensions(state_in.q, self.v_k, h, control.tensions)
             self.assemble(state_in.q, self.v_k, self.y, control.tensions, h, first=(it == 0))
-            if feedback is not None and getattr(feedback, "implicit", False):
+            if implicit_fb:
                 its += feedback.implicit_solve(self, h)
             else:
-                its += self.solve()
+                its += self.solve(device_side=device_side)
             wp.launch(k["update_state"], m.num_nodes, device=dev,
                       inputs=[self.v_k, self.dv, state_in.q, m.fixed, m.scalar(h), state_out.v, state_out.q])
             if it + 1 < self.newton_iterations:
                 wp.copy(self.v_k, state_out.v)
                 wp.copy(self.y, state_out.q)
         wp.launch(k["check_finite"], m.num_nodes, device=dev,
-                  inputs=[state_out.v, m.scalar(self.max_speed), int(step_index), self.flag])
-        self.last_iterations = its
-        self.total_iterations += its
+                  inputs=[state_out.v, m.scalar(self.max_speed), self.step_counter, self.flag])
+        wp.launch(k["advance_step"], 1, device=dev, inputs=[self.step_counter])
+        self.last_iterations = None if device_side else its
+        self._host_iterations += its
         return its
 
     def failed_step(self):
         """The first step index at which the state was NaN or ran away, or None."""
         s = int(self.flag.numpy()[0])
         return None if s == np.iinfo(np.int32).max else s
+

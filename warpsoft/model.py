@@ -88,6 +88,7 @@ class Model:
         layout = getattr(robot, "batch_layout", None)
         # scalar-DOF offsets of independent robots in a batch (None: one robot)
         self.batch_dof_offsets = None if layout is None else 3 * np.asarray(layout.node_offsets, dtype=np.int64)
+        self.batch_tet_offsets = None if layout is None else np.asarray(layout.tet_offsets, dtype=np.int64)
 
         offsets, cols, rows, block_index = block_pattern(tets, N)
         self.nnzb = len(cols)

@@ -1,6 +1,7 @@
 """`Simulator`: the friendly front of a robot's Model, State, Control and solver."""
 from __future__ import annotations
 
+import logging
 import time as _time
 from types import SimpleNamespace
 
@@ -11,6 +12,8 @@ from .errors import ModelError, SimulationError
 from .feedback import StateFeedback
 from .integrator import ImplicitEuler
 from .trajectory import Trajectory
+
+log = logging.getLogger("warpsoft")
 
 
 class Simulator:
@@ -24,12 +27,18 @@ class Simulator:
         pull_only: clamp negative cable tensions at 0 (cables only pull); by
             default they are allowed (the paper's idealisation) and counted.
         initial_positions, initial_velocities: (N, 3) [m], [m/s]; default rest, 0.
+        cuda_graph: capture each step (assembly, preconditioned CG with a device-side
+            stopping test, cable forces, an explicit controller's kernels) once as a CUDA
+            graph and replay it, so a step makes no host synchronisation. None (default):
+            on CUDA devices that support conditional graph nodes (CUDA 12.4+ driver) with
+            warp-cg. A step that cannot be captured (host-side implicit feedback) runs
+            uncaptured.
         **solver_options: passed to `ImplicitEuler` (newton_iterations,
-            linear_solver, tol, max_iterations, max_speed).
+            linear_solver, tol, max_iterations, max_speed, preconditioner, ...).
     """
 
     def __init__(self, robot, dt=0.01, device="cpu", dtype="float64", *, pull_only=False,
-                 initial_positions=None, initial_velocities=None, **solver_options):
+                 initial_positions=None, initial_velocities=None, cuda_graph=None, **solver_options):
         if not (np.isfinite(dt) and dt > 0):
             raise ModelError(f"Simulator: dt must be a positive time step in seconds; got {dt!r}")
         self.robot = robot.freeze()
@@ -39,6 +48,16 @@ class Simulator:
         self.solver = ImplicitEuler(self.model, **solver_options)
         self.control = self.model.control()
         self._states = [self.model.state(), self.model.state()]
+        dev = self.model.device
+        can_capture = dev.is_cuda and self.solver.linear_solver == "warp-cg" and wp.is_conditional_graph_supported()
+        if cuda_graph and not can_capture:
+            raise ModelError(
+                f"cuda_graph=True needs a CUDA device with conditional graph nodes (CUDA 12.4+ driver) and "
+                f"linear_solver='warp-cg'; got device {dev}, solver {self.solver.linear_solver!r}"
+            )
+        self.cuda_graph = can_capture if cuda_graph is None else bool(cuda_graph)
+        self._graphs = {}  # (input state index, feedback) -> captured step
+        self._loaded = False  # Warp modules of the device-side step loaded (a first uncaptured step ran)
         self.reset(initial_positions, initial_velocities)
 
     @property
@@ -61,6 +80,7 @@ class Simulator:
         self._states[0].v.assign(np.asarray(v, dtype=self.model.np_dtype))
         self.time = float(time)
         self.steps = 0
+        self.solver.reset_counter(0)
 
     def positions(self) -> np.ndarray:
         return self.state.q.numpy().astype(np.float64)
@@ -109,12 +129,33 @@ class Simulator:
             if self.robot.num_cables:
                 self.control.tensions.assign(u.astype(self.model.np_dtype))
         s_in, s_out = self._states
-        self.solver.step(s_in, s_out, self.control, self.dt, step_index=self.steps, feedback=feedback)
+        if self.cuda_graph and not getattr(feedback, "implicit", False):
+            self._graph_step(s_in, s_out, feedback)
+        else:
+            self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback)
         self._states.reverse()
         self.steps += 1
         self.time += self.dt
         if self.model.device.is_cpu:
             self._check()
+
+    def _graph_step(self, s_in, s_out, feedback):
+        """Replay the captured step s_in -> s_out (capturing it the first time).
+
+        The first device-side step runs uncaptured, so that every Warp module is loaded
+        before a capture; the two directions of the state swap are captured separately."""
+        if not self._loaded:
+            self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback, device_side=True)
+            self._loaded = True
+            return
+        key = (id(s_in), id(feedback))
+        entry = self._graphs.get(key)
+        if entry is None or entry[1] is not feedback:
+            self.solver.prepare(self.dt)
+            with wp.ScopedCapture(device=self.model.device) as capture:
+                self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback, device_side=True)
+            entry = self._graphs[key] = (capture.graph, feedback)
+        wp.capture_launch(entry[0])
 
     def _check(self):
         bad = self.solver.failed_step()
@@ -163,7 +204,7 @@ class Simulator:
 
             bar = tqdm(total=n_steps, desc="simulating", unit="step", leave=False)
         t0 = _time.perf_counter()
-        its0 = self.solver.total_iterations
+        its0, unconv0 = self.solver.total_iterations, self.solver.unconverged_solves
         # exactly one of fn (host tensions) and feedback (device kernel) is set
         u_first = self._host_tensions(fn) if fn is not None else feedback.initial_tensions(self)
         record(u_first)
@@ -188,6 +229,10 @@ class Simulator:
         wp.synchronize_device(self.model.device)
         self._check()
         wall = _time.perf_counter() - t0
+        unconverged = self.solver.unconverged_solves - unconv0
+        if unconverged and self.solver.linear_solver == "warp-cg":
+            log.warning("%d linear solve(s) of this run stopped at max_iterations = %d above tol = %.1e",
+                        unconverged, self.solver.max_iterations, self.solver.tol)
         info = dict(steps=n_steps, wall_time_s=wall, device=str(self.model.device), dtype=self.model.dtype,
                     linear_solver=self.solver.linear_solver, solve_tolerance=self.solver.tol,
                     linear_iterations=self.solver.total_iterations - its0, pull_only=self.pull_only,

@@ -1,0 +1,105 @@
+"""Warp kernels of the rotated rest-inverse preconditioner (warpsoft.preconditioner).
+
+The corotated step matrix is A(q) = (1 + h a) M + (h b + h^2) sum_e R_e K_e R_e^T: it
+changes with the element rotations R_e only. With one rotation per node, R_i (the polar
+factor of the volume-weighted sum of the rotations of the tetrahedra around node i),
+A(q) ~ R A_0 R^T, R = blockdiag(R_i), and the preconditioner applies
+
+    z = R A_0^{-1} R^T r
+
+with A_0^{-1} the dense inverse of the rest-shape matrix, computed once on the host and
+shared by the robots of a batch that have the same mesh (kernels one thread per node, per
+tetrahedron, or per (column chunk, robot group, DOF) for the dense product).
+"""
+
+import functools
+from typing import Any
+
+import warp as wp
+
+from kernels.fem import fem_kernels
+
+
+@functools.lru_cache(maxsize=None)
+def precond_kernels(scalar, pscalar, robots_per_thread):
+    """Kernels for state scalar type `scalar`, stored-inverse type `pscalar` and
+    `robots_per_thread` robots sharing each load of the inverse."""
+    fk = fem_kernels(scalar)
+    vec3, mat33 = fk["vec3"], fk["mat33"]
+    polar_rotation = fk["polar_rotation"]
+    RB = int(robots_per_thread)
+
+    @wp.kernel
+    def accumulate_rotations(tets: wp.array2d(dtype=wp.int32), vol: wp.array(dtype=scalar),
+                             rot: wp.array(dtype=mat33), acc: wp.array(dtype=mat33)):
+        # one thread per tetrahedron: acc_i += V_e R_e for its four nodes
+        e = wp.tid()
+        w = vol[e] * rot[e]
+        for j in range(4):
+            wp.atomic_add(acc, tets[e, j], w)
+
+    @wp.kernel
+    def nodal_rotations(acc: wp.array(dtype=mat33), iterations: int, out: wp.array(dtype=mat33)):
+        # one thread per node: R_i = polar factor of sum_e V_e R_e
+        i = wp.tid()
+        out[i] = polar_rotation(acc[i], iterations)
+
+    @wp.kernel
+    def rotate_transpose(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
+        # out_i = R_i^T x_i
+        i = wp.tid()
+        out[i] = wp.transpose(R[i]) * x[i]
+
+    @wp.kernel
+    def rotate_axpby(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), y: wp.array(dtype=vec3),
+                     alpha: scalar, beta: scalar, z: wp.array(dtype=vec3)):
+        # z_i = alpha R_i x_i + beta y_i  (the LinearOperator convention of warp.optim.linear)
+        i = wp.tid()
+        rx = alpha * (R[i] * x[i])
+        if beta == scalar(0.0):
+            z[i] = rx
+        else:
+            z[i] = rx + beta * y[i]
+
+    @wp.kernel
+    def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=scalar), n: int, chunk: int,
+                    num_robots: int, out: wp.array(dtype=scalar)):
+        # out[b n + i] += sum_{j in chunk c} P[j, i] x[b n + j], for robots b = g RB .. g RB + RB - 1.
+        # P is symmetric: thread i reads column i, so a warp's loads of a row j are contiguous.
+        c, g, i = wp.tid()
+        j0 = c * chunk
+        j1 = wp.min(j0 + chunk, n)
+        acc = wp.vector(dtype=scalar, length=RB)
+        b0 = g * RB
+        for j in range(j0, j1):
+            p = scalar(P[j, i])
+            for k in range(RB):
+                b = b0 + k
+                if b < num_robots:
+                    acc[k] = acc[k] + p * x[b * n + j]
+        for k in range(RB):
+            b = b0 + k
+            if b < num_robots:
+                wp.atomic_add(out, b * n + i, acc[k])
+
+    return dict(accumulate_rotations=accumulate_rotations, nodal_rotations=nodal_rotations,
+                rotate_transpose=rotate_transpose, rotate_axpby=rotate_axpby, dense_apply=dense_apply)
+
+
+@wp.kernel
+def invert_diagonal_blocks(values: wp.array(dtype=Any), diag: wp.array(dtype=wp.int32), out: wp.array(dtype=Any)):
+    """Block Jacobi: out_i = inverse of the diagonal block values[diag[i]] (one thread per node)."""
+    i = wp.tid()
+    out[i] = wp.inverse(values[diag[i]])
+
+
+@wp.kernel
+def count_solve(its: wp.array(dtype=int), r_norm_sq: wp.array(dtype=Any), atol_sq: wp.array(dtype=Any),
+                counts: wp.array(dtype=wp.int64)):
+    """After a device-side CG solve (one thread per robot): counts[0] += its iterations,
+    counts[1] += its robots left above the tolerance."""
+    b = wp.tid()
+    if b == 0:
+        counts[0] = counts[0] + wp.int64(its[0])
+    if r_norm_sq[b] > atol_sq[b]:
+        wp.atomic_add(counts, 1, wp.int64(1))

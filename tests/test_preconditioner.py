@@ -1,0 +1,196 @@
+"""The warp-cg preconditioners and the device-side (graph-capturable) step.
+
+Independent truths: a rigid rotation Q of the whole robot makes every nodal rotation Q and the
+step matrix exactly R A_0 R^T (lumped mass is isotropic), so the rotated rest inverse is then the
+exact inverse; solutions are compared with a sparse LU; a batch's robots against their runs alone.
+"""
+import numpy as np
+import pytest
+import warp as wp
+
+import warpsoft as ws
+from warpsoft.batch import batch
+from warpsoft.preconditioner import BlockJacobi, RotatedRestInverse, make_preconditioner
+
+
+def beam(young=3e5, cells=(8, 2, 2), length=0.05):
+    mesh = ws.meshes.beam(size=(length, 0.01, 0.01), cells=cells)
+    robot = ws.SoftRobot(mesh, ws.Material(young, 0.45, 1000.0), rayleigh_mass=0.1, rayleigh_stiffness=0.05,
+                         gravity=(0.0, -9.81, 0.0))
+    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
+    robot.add_cable([[-0.01, 0.008, 0.005], [0.3 * length, 0.008, 0.005], [length, 0.008, 0.005]],
+                    pull_point=True, name="top")
+    return robot
+
+
+def rotation(axis, angle):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def rigidly_rotated_solver(device, storage, Q):
+    """A warp-cg solver with its matrix assembled at the rest shape turned by Q (no fixed nodes,
+    so that the turned robot is unconstrained like the rest one)."""
+    mesh = ws.meshes.beam(size=(0.05, 0.01, 0.01), cells=(6, 2, 2))
+    robot = ws.SoftRobot(mesh, ws.Material(3e5, 0.45, 1000.0), rayleigh_mass=0.1, rayleigh_stiffness=0.05)
+    sim = ws.Simulator(robot, dt=0.01, device=device, linear_solver="warp-cg",
+                       preconditioner="rotated-rest-inverse", preconditioner_storage=storage)
+    s, m = sim.solver, sim.model
+    s.prepare(0.01)
+    q = wp.array((mesh.nodes @ Q.T + 0.01).astype(m.np_dtype), dtype=m.vec3, device=m.device)
+    s.assemble(q, sim.state.v, q, sim.control.tensions, 0.01, first=True)
+    return s, m
+
+
+@pytest.mark.parametrize("storage", ["float64", "float32"])
+def test_rotated_rest_inverse_is_exact_under_a_rigid_rotation(device, storage):
+    Q = rotation([1.0, 2.0, 0.5], 1.1)
+    s, m = rigidly_rotated_solver(device, storage, Q)
+    P = s.preconditioner
+    assert isinstance(P, RotatedRestInverse)
+    R = P.R.numpy()
+    np.testing.assert_allclose(R, np.broadcast_to(Q, R.shape), atol=1e-10)
+    A = s._scipy_matrix()
+    x = np.random.default_rng(0).standard_normal(A.shape[0])
+    r = wp.array((A @ x).reshape(-1, 3).astype(m.np_dtype), dtype=m.vec3, device=m.device)
+    z = wp.zeros_like(r)
+    P.operator.matvec(r, z, z, 1.0, 0.0)
+    err = np.linalg.norm(z.numpy().ravel() - x) / np.linalg.norm(x)
+    # rounding the stored inverse perturbs P A = I by about eps(storage) cond(A)
+    bound = 10 * np.finfo(storage).eps * np.linalg.cond(A.toarray())
+    assert err < bound, (err, bound)
+    if storage == "float64":
+        assert err < 1e-9
+
+
+def test_dense_inverse_and_its_errors():
+    rng = np.random.default_rng(1)
+    B = rng.standard_normal((7, 7))
+    A = B @ B.T + 7 * np.eye(7)
+    np.testing.assert_allclose(RotatedRestInverse.dense_inverse(A) @ A, np.eye(7), atol=1e-12)
+    with pytest.raises(ws.ModelError, match="not positive definite"):
+        RotatedRestInverse.dense_inverse(-A)
+
+
+@pytest.mark.parametrize("preconditioner", ["block-jacobi", "rotated-rest-inverse"])
+def test_warp_cg_matches_sparse_lu(device, preconditioner):
+    u = [0.05]
+    ref = ws.Simulator(beam(), dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
+    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12,
+                       preconditioner=preconditioner)
+    tr = sim.run(0.1, tensions=u)
+    d = np.abs(ref.positions - ref.positions[0]).max()
+    assert np.abs(tr.positions - ref.positions).max() < 1e-9 * d + 1e-15
+    its = tr.info["linear_iterations"] / tr.info["steps"]
+    if preconditioner == "rotated-rest-inverse":
+        assert its < 0.25 * ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12,
+                                         preconditioner="block-jacobi").run(0.1, tensions=u).info[
+                                             "linear_iterations"] / tr.info["steps"]
+
+
+def test_device_side_step_matches_host_checked_step(device):
+    """The step a CUDA graph captures (CG stopped by a device-side test, counters on the device)
+    gives the host-checked step's states; its iterations and step counter are counted on the device."""
+    out = {}
+    for device_side in (False, True):
+        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-11)
+        sim.control.tensions.assign(np.array([0.05], dtype=sim.model.np_dtype))
+        s = sim.solver
+        s.prepare(sim.dt)
+        for _ in range(6):
+            s.step(sim._states[0], sim._states[1], sim.control, sim.dt, device_side=device_side)
+            sim._states.reverse()
+        out[device_side] = sim.positions()
+        assert int(s.step_counter.numpy()[0]) == 6
+        assert s.total_iterations > 6 and s.unconverged_solves == 0
+    d = np.abs(out[False] - beam().mesh.nodes).max()
+    assert np.abs(out[True] - out[False]).max() <= 1e-9 * d
+
+
+def test_device_side_step_counts_unconverged_solves_and_reports_the_failing_step(device):
+    limit = 2e-4  # [m/s]: gravity makes the beam faster than this within the steps
+    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12, max_iterations=2,
+                       preconditioner="block-jacobi", max_speed=limit)
+    s = sim.solver
+    s.prepare(sim.dt)
+    speeds = []
+    for _ in range(3):
+        s.step(sim._states[0], sim._states[1], sim.control, sim.dt, device_side=True)
+        sim._states.reverse()
+        speeds.append(np.linalg.norm(sim.velocities(), axis=1).max())
+    assert s.unconverged_solves == 3
+    assert s.total_iterations == 6
+    first = int(np.argmax(np.array(speeds) > limit))
+    assert speeds[first] > limit and s.failed_step() == first, (speeds, s.failed_step())
+
+
+def test_device_side_step_refuses_host_work(device):
+    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg")
+
+    class Implicit:
+        implicit = True
+
+    with pytest.raises(ws.ModelError, match="implicit feedback"):
+        sim.solver.step(sim._states[0], sim._states[1], sim.control, sim.dt, feedback=Implicit(), device_side=True)
+    if device == "cpu":
+        lu = ws.Simulator(beam(), dt=0.01)
+        with pytest.raises(ws.ModelError, match="warp-cg"):
+            lu.solver.step(lu._states[0], lu._states[1], lu.control, lu.dt, device_side=True)
+
+
+def test_cuda_graph_replay_matches_uncaptured_steps(device):
+    """On CUDA the captured, replayed step equals the uncaptured one; elsewhere asking for it says why not."""
+    if device == "cpu":
+        with pytest.raises(ws.ModelError, match="CUDA device"):
+            ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", cuda_graph=True)
+        assert ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg").cuda_graph is False
+        return
+    runs = {}
+    for graph in (False, True):
+        sim = ws.Simulator(beam(), dt=0.01, device=device, tol=1e-11, cuda_graph=graph)
+        runs[graph] = sim.run(0.2, tensions=lambda t, s: [0.05 + 0.05 * np.sin(20 * t)])
+        assert sim.cuda_graph is graph and (len(sim._graphs) == 2) is graph
+    d = np.abs(runs[False].positions - runs[False].positions[0]).max()
+    assert np.abs(runs[True].positions - runs[False].positions).max() <= 1e-9 * d
+    assert runs[True].info["linear_iterations"] > 0
+
+
+@pytest.mark.parametrize("device_side", [False, True])
+def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, device_side):
+    youngs, tensions = [2e5, 3e5, 6e5, 4e5, 5e5], [[0.1], [0.05], [0.2], [0.0], [0.15]]
+    alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.15, tensions=u)
+             for E, u in zip(youngs, tensions)]
+    joined, layout = batch([beam(E) for E in youngs])
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12)
+    sim.solver.prepare(sim.dt)
+    P = sim.solver.preconditioner
+    assert isinstance(P, RotatedRestInverse) and P.num_robots == 5 and P.P.shape == (3 * beam().num_nodes,) * 2
+    if device_side:
+        sim.control.tensions.assign(layout.join(tensions).astype(sim.model.np_dtype))
+        for _ in range(15):
+            sim.solver.step(sim._states[0], sim._states[1], sim.control, sim.dt, device_side=True)
+            sim._states.reverse()
+        finals = [sim.positions()[layout.nodes(k)] for k in range(5)]
+    else:
+        tr = sim.run(0.15, tensions=layout.join(tensions))
+        finals = [p.positions[-1] for p in layout.split(tr, [beam(E) for E in youngs])]
+    for k, (a, q) in enumerate(zip(alone, finals)):
+        d = np.abs(a.positions[-1] - a.positions[0]).max()
+        assert np.abs(q - a.positions[-1]).max() <= 1e-8 * d, k
+
+
+def test_mixed_batch_falls_back_to_block_jacobi():
+    joined, _ = batch([beam(cells=(8, 2, 2)), beam(cells=(6, 1, 2), length=0.04)])
+    sim = ws.Simulator(joined, dt=0.01, linear_solver="warp-cg")
+    assert isinstance(make_preconditioner("auto", sim.solver, 0.01), BlockJacobi)
+    with pytest.raises(ws.ModelError, match="same mesh"):
+        make_preconditioner("rotated-rest-inverse", sim.solver, 0.01)
+    with pytest.raises(ws.ModelError, match="preconditioner must be one of"):
+        ws.Simulator(beam(), dt=0.01, linear_solver="warp-cg", preconditioner="ilu")
+
+
+def test_auto_takes_block_jacobi_above_the_dense_limit():
+    sim = ws.Simulator(beam(), dt=0.01, linear_solver="warp-cg", dense_max_dofs=30)
+    sim.solver.prepare(0.01)
+    assert isinstance(sim.solver.preconditioner, BlockJacobi)

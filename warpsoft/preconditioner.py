@@ -1,0 +1,191 @@
+"""Preconditioners of the implicit step's CG solve on a Warp device (`linear_solver="warp-cg"`).
+
+The step matrix of a soft robot, A = (1 + h a) M + (h b + h^2) K(q), is stiffness-dominated:
+Jacobi-preconditioned CG needs about 1100-1300 iterations at a relative tolerance of 1e-6 on
+the SoftRobots trunk at h = 0.01 s. A factorisation of one step's matrix is a poor
+preconditioner a few steps later, because the stiff element modes turn with the elements
+(measured: 300-800 iterations). What A does change by is the rotation of its elements,
+K(q) = sum_e R_e K_e R_e^T, so the preconditioner here undoes the rotation first:
+
+    "rotated-rest-inverse":  z = R A_0^{-1} R^T r,
+
+A_0 the step matrix at the rest shape (R_e = I), inverted densely once on the host, R the
+block-diagonal of one rotation per node (the polar factor of the volume-weighted sum of the
+rotations of the node's tetrahedra, refreshed on the device each step). Measured on the
+709-node trunk bent by 2 N on one cable (nodal rotations up to 158 degrees): 18-89
+iterations, against 1100-1300 for Jacobi. Its cost is one dense product per iteration
+(n^2 stored values for n DOFs per robot, float32 by default), so it is chosen for robots of up to
+`dense_max_dofs` DOFs; the robots of a batch with the same mesh share one A_0^{-1}
+(computed from the first robot's material: for the others it is still a preconditioner).
+
+    "block-jacobi": z = D^{-1} r with D the 3x3 diagonal blocks of A (any size).
+
+Each object exposes `operator` (a warp.optim.linear.LinearOperator for CG's `M`) and
+`update()`, launched after every assembly; neither synchronises with the host, so both can
+be captured in a CUDA graph.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.linalg as sla
+import warp as wp
+import warp.optim.linear as wla
+
+from kernels.precond import invert_diagonal_blocks, precond_kernels
+
+from .errors import ModelError
+
+log = logging.getLogger("warpsoft")
+
+PRECONDITIONERS = ("auto", "block-jacobi", "rotated-rest-inverse")
+
+
+class BlockJacobi:
+    """z = D^{-1} r, D the 3x3 diagonal blocks of the step matrix (refreshed by `update`)."""
+
+    name = "block-jacobi"
+
+    def __init__(self, solver):
+        m = solver.model
+        self.model = m
+        rows = np.repeat(np.arange(m.num_nodes), np.diff(m.offsets_np))
+        self.diag = wp.array(np.flatnonzero(rows == m.columns_np).astype(np.int32), dtype=wp.int32, device=m.device)
+        self.inv = wp.zeros(m.num_nodes, dtype=m.mat33, device=m.device)
+        self.kernels = precond_kernels(m.scalar, m.scalar, 1)
+        n3 = 3 * m.num_nodes
+        self.operator = wla.LinearOperator((n3, n3), m.mat33, m.device, self._matvec)
+
+    def update(self):
+        m = self.model
+        wp.launch(invert_diagonal_blocks, m.num_nodes, inputs=[m.A.values, self.diag, self.inv], device=m.device)
+
+    def _matvec(self, x, y, z, alpha, beta):
+        m = self.model
+        wp.launch(self.kernels["rotate_axpby"], m.num_nodes, device=m.device,
+                  inputs=[self.inv, x, y, m.scalar(alpha), m.scalar(beta), z])
+
+
+def _robot_blocks(model):
+    """(number of robots, nodes per robot) if every robot of the (batched) model has the same
+    mesh, fixed nodes and rest shape matrices; else None."""
+    offs = model.batch_dof_offsets
+    if offs is None:
+        return 1, model.num_nodes
+    sizes = np.diff(offs) // 3
+    tet_offs = model.batch_tet_offsets
+    if np.any(sizes != sizes[0]) or np.any(np.diff(tet_offs) != tet_offs[1] - tet_offs[0]):
+        return None
+    B, n, T = len(sizes), int(sizes[0]), int(tet_offs[1] - tet_offs[0])
+    tets = model.tets.numpy().reshape(B, T, 4) - (np.arange(B) * n)[:, None, None]
+    Bm = model.Bm.numpy().reshape(B, T, 9)
+    fixed = model.fixed.numpy().reshape(B, n)
+    same = (np.all(tets == tets[0]) and np.all(fixed == fixed[0])
+            and np.allclose(Bm, Bm[0], rtol=1e-9, atol=0.0))
+    return (B, n) if same else None
+
+
+class RotatedRestInverse:
+    """z = R A_0^{-1} R^T r (see the module docstring), for a step of h seconds.
+
+    Args:
+        solver: the ImplicitEuler whose model and buffers it uses.
+        h: the time step [s] A_0 is built for.
+        storage: scalar type of the stored dense inverse, "float32" (default: half the bytes
+            per CG iteration; a preconditioner needs no more) or "float64".
+        robots_per_thread: robots of a batch sharing each load of A_0^{-1} in one thread.
+    """
+
+    name = "rotated-rest-inverse"
+
+    def __init__(self, solver, h, *, storage="float32", robots_per_thread=4):
+        m = self.model = solver.model
+        blocks = _robot_blocks(m)
+        if blocks is None:
+            raise ModelError("the rotated-rest-inverse preconditioner needs every robot of a batch to have the same "
+                             "mesh and fixed nodes; use preconditioner='block-jacobi' for mixed batches")
+        self.num_robots, self.robot_nodes = blocks
+        n = 3 * self.robot_nodes
+        if storage not in ("float32", "float64"):
+            raise ModelError(f"preconditioner storage must be 'float32' or 'float64'; got {storage!r}")
+        pscalar = wp.float32 if storage == "float32" else wp.float64
+        self.h = float(h)
+        self.storage = storage
+        RB = 1 if self.num_robots == 1 else int(robots_per_thread)
+        self.kernels = precond_kernels(m.scalar, pscalar, RB)
+        self.groups = (self.num_robots + RB - 1) // RB
+        # columns per thread: enough threads (~2^18) to cover the card's latency, few atomics
+        self.chunk = int(max(32, min(1024, -(-n * n * self.groups // (1 << 18)))))
+        self.chunks = -(-n // self.chunk)
+        A0 = self._rest_matrix(solver, n)
+        self.P = wp.array(self.dense_inverse(A0).astype(np.dtype(storage)), dtype=pscalar, device=m.device)
+        N, dev = m.num_nodes, m.device
+        self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
+        self.R = wp.zeros(N, dtype=m.mat33, device=dev)
+        self.R.assign(np.tile(np.eye(3), (N, 1, 1)).astype(m.np_dtype))
+        self.t1 = wp.zeros(N, dtype=m.vec3, device=dev)
+        self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)
+        self.t1_flat = self.t1.view(m.scalar).flatten()
+        self.t2_flat = self.t2.view(m.scalar).flatten()
+        self.rot = solver.rot
+        n3 = 3 * N
+        self.operator = wla.LinearOperator((n3, n3), m.mat33, dev, self._matvec)
+        self.nbytes = self.P.capacity
+
+    @staticmethod
+    def dense_inverse(A):
+        """Inverse of a dense SPD matrix by Cholesky (LAPACK potrf/potri), symmetrised."""
+        c, info = sla.lapack.dpotrf(np.asarray(A, dtype=np.float64), lower=False)
+        if info != 0:
+            raise ModelError(f"the rest-shape step matrix is not positive definite (Cholesky pivot {info}); "
+                             "check the material and the fixed nodes")
+        inv, info = sla.lapack.dpotri(c, lower=False)
+        if info != 0:
+            raise ModelError(f"inverting the rest-shape step matrix failed (LAPACK potri info {info})")
+        return np.triu(inv) + np.triu(inv, 1).T
+
+    def _rest_matrix(self, solver, n):
+        """A_0 of the first robot: the step matrix assembled at the rest shape, on the host."""
+        m = self.model
+        zero_v = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
+        tens = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=m.device)
+        solver.assemble(m.X, zero_v, m.X, tens, self.h, first=True)
+        return solver._scipy_matrix().tocsr()[:n, :n].toarray()
+
+    def update(self):
+        """Nodal rotations from the element rotations of the last assembly (solver.rot)."""
+        m, k = self.model, self.kernels
+        self.acc.zero_()
+        wp.launch(k["accumulate_rotations"], m.num_tets, device=m.device, inputs=[m.tets, m.vol, self.rot, self.acc])
+        wp.launch(k["nodal_rotations"], m.num_nodes, device=m.device, inputs=[self.acc, m.polar_iterations, self.R])
+
+    def _matvec(self, x, y, z, alpha, beta):
+        m, k = self.model, self.kernels
+        n = 3 * self.robot_nodes
+        wp.launch(k["rotate_transpose"], m.num_nodes, device=m.device, inputs=[self.R, x, self.t1])
+        self.t2.zero_()
+        wp.launch(k["dense_apply"], (self.chunks, self.groups, n), device=m.device,
+                  inputs=[self.P, self.t1_flat, n, self.chunk, self.num_robots, self.t2_flat])
+        wp.launch(k["rotate_axpby"], m.num_nodes, device=m.device,
+                  inputs=[self.R, self.t2, y, m.scalar(alpha), m.scalar(beta), z])
+
+
+def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float32"):
+    """The preconditioner `name` (one of PRECONDITIONERS) for `solver` at step h [s].
+
+    "auto" takes the rotated rest inverse where every robot has at most `dense_max_dofs`
+    DOFs and a batch shares one mesh, block Jacobi otherwise."""
+    if name not in PRECONDITIONERS:
+        raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {name!r}")
+    m = solver.model
+    if name == "auto":
+        blocks = _robot_blocks(m)
+        if blocks is None or 3 * blocks[1] > dense_max_dofs:
+            log.info("warp-cg: block-Jacobi preconditioner (%s)",
+                     "mixed batch" if blocks is None else f"{3 * blocks[1]} DOFs per robot > {dense_max_dofs}")
+            return BlockJacobi(solver)
+        name = "rotated-rest-inverse"
+    if name == "block-jacobi":
+        return BlockJacobi(solver)
+    return RotatedRestInverse(solver, h, storage=storage)
