@@ -30,11 +30,11 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
     RB = int(robots_per_thread)
 
     @wp.kernel
-    def accumulate_rotations(tets: wp.array2d(dtype=wp.int32), vol: wp.array(dtype=scalar),
+    def accumulate_rotations(tets: wp.array2d(dtype=wp.int32), weight: wp.array(dtype=scalar),
                              rot: wp.array(dtype=mat33), acc: wp.array(dtype=mat33)):
-        # one thread per tetrahedron: acc_i += V_e R_e for its four nodes
+        # one thread per tetrahedron: acc_i += w_e R_e for its four nodes (w_e: volume / mean volume)
         e = wp.tid()
-        w = vol[e] * rot[e]
+        w = weight[e] * rot[e]
         for j in range(4):
             wp.atomic_add(acc, tets[e, j], w)
 

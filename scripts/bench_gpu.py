@@ -1,20 +1,27 @@
-"""Benchmark of the step loop across mesh sizes and batch sizes (run it through the device tool
-for CUDA figures; on the CPU it runs the small cases).
+"""Benchmark of the step loop across mesh sizes, batch sizes, precisions and solver variants (run
+it through the device tool for CUDA figures; on the CPU it runs the small cases).
 
-Part 1, one robot: the generated trunk at several resolutions (709 nodes / 2052 tets, 1577 / 5103,
-about 20 000 and 100 000 tetrahedra): ms per step (median), CG iterations per step, ms per CG iteration, and, on
-CUDA, the floor that memory bandwidth sets for one CG iteration: the bytes one iteration must
-move (the BSR values and column indices once, the vector gathers and the CG vector updates) over
-the card's copy bandwidth measured here (a large device-to-device copy, bytes read + written).
+Part 1, one robot: the generated trunk at ~1000, 2052 (709 nodes), 5103 (1577 nodes), ~20 000 and
+~100 000 tetrahedra, each step from the static equilibrium under 0.05 N per cable: ms per step
+(median), CG iterations per step, ms per CG iteration, and, on CUDA, the floor that memory
+bandwidth sets for one CG iteration: the bytes one iteration must move (the BSR values and column
+indices once, the vector gathers, the CG vector updates and, with the rotated rest inverse, its
+dense matrix once) over the card's copy bandwidth measured here (a large device-to-device copy,
+bytes read + written). Variants compared in the same run: the preconditioner (block Jacobi or the
+rotated rest-shape inverse, warpsoft.preconditioner) and, on CUDA, the step replayed as a CUDA
+graph or launched from Python with CG's host check every 10 iterations.
 
-Part 2, batches: B copies of the 709- and 1577-node trunks (per-robot tensions) as one
-block-diagonal system (warpsoft.batch): robot-steps per second for each B.
+Part 2, batches: B copies of the 709- and 1577-node trunks (tensions uniform in [0, 0.1] N per
+cable) as one block-diagonal system (warpsoft.batch) with the default solver (on CUDA: the shared
+rotated rest inverse, CUDA graph): robot-steps per second for each B.
 
-    python scripts/bench_gpu.py --device cuda:0 [--dtype float64] [--steps 20] [--sizes ...] [--batches ...]
+    python scripts/bench_gpu.py --device cuda:0 [--dtypes float32 float64] [--steps 20] [--sizes ...]
+        [--batches 1 16 256 1024] [--json out.json]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -25,9 +32,8 @@ from warpsoft.batch import batch
 
 from bench_step import generated_trunk, time_steps
 
-# key -> preset or (n_radial, n_axial, sectors) of the generated trunk: 709 nodes / 2052 tets,
-# 1577 nodes / 5103 tets, then about 20 000 and 100 000 tetrahedra
-RESOLUTIONS = {"700": None, "1550": "paper", "20k-tets": (4, 80, 7), "100k-tets": (6, 160, 8)}
+# key -> preset or (n_radial, n_axial, sectors) of the generated trunk
+RESOLUTIONS = {"1k-tets": (2, 8, 6), "700": None, "1550": "paper", "20k-tets": (4, 80, 7), "100k-tets": (6, 160, 8)}
 
 
 def copy_bandwidth(device, nbytes=1 << 28):
@@ -45,19 +51,25 @@ def copy_bandwidth(device, nbytes=1 << 28):
     return 2 * nbytes / float(np.median(ts))
 
 
-def cg_iteration_bytes(model):
-    """Bytes one CG iteration must move: BSR values + columns, the gathered x, y, and ~6 vector passes."""
+def cg_iteration_bytes(solver):
+    """Bytes one CG iteration must move at least: BSR values + columns, the gathered x, ~6 vector
+    passes, and the stored dense inverse once (the rotated rest inverse; shared by a batch)."""
+    model = solver.model
     s = 8 if model.dtype == "float64" else 4
     n3 = 3 * model.num_nodes
-    return model.nnzb * (9 * s + 4) + model.nnzb * 3 * s + n3 * s + 6 * 2 * n3 * s
+    bsr = model.nnzb * (9 * s + 4) + model.nnzb * 3 * s + n3 * s + 6 * 2 * n3 * s
+    P = getattr(solver.preconditioner, "P", None)
+    return bsr + (0 if P is None else P.capacity)
 
 
-def warm_time_steps(sim, u, steps):
-    """One warm-up step (kernel compilation, first factorisation), then bench_step.time_steps."""
-    sim.step(u)
+def measure(sim, u, steps):
+    """Two warm-up steps (kernel compilation, the preconditioner, the graph capture), then the
+    median over `steps` timed steps: (ms/step, CG iterations/step)."""
+    for _ in range(3):
+        sim.step(u)
     wp.synchronize_device(sim.device)
     sec, its, _ = time_steps(sim, u, steps)
-    return sec, its
+    return 1e3 * sec, its
 
 
 def robot_for(key):
@@ -69,45 +81,80 @@ def robot_for(key):
     return generated_trunk(resolution=res)
 
 
+def variants(device, dofs, dense_max_dofs):
+    """(preconditioner, cuda_graph) pairs compared for one robot."""
+    pre = ["block-jacobi"] + (["rotated-rest-inverse"] if dofs <= dense_max_dofs else [])
+    graphs = [False] if wp.get_device(device).is_cpu else [False, True]
+    return [(p, g) for p in pre for g in graphs]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--dtype", default="float64")
+    ap.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--tol", type=float, default=1e-6, help="relative CG tolerance (the issue's 1e-6)")
-    ap.add_argument("--sizes", nargs="*", default=["700", "1550", "20k-tets"], choices=list(RESOLUTIONS))
+    ap.add_argument("--sizes", nargs="*", default=["1k-tets", "700", "1550", "20k-tets"], choices=list(RESOLUTIONS))
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 16])
     ap.add_argument("--batch-meshes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
+    ap.add_argument("--dense-max-dofs", type=int, default=12000)
+    ap.add_argument("--json", default=None, help="write every row here too")
     a = ap.parse_args(argv)
     dev = wp.get_device(a.device)
     bw = None if dev.is_cpu else copy_bandwidth(dev)
-    print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), {a.dtype}, warp {wp.__version__}, "
-          f"CG tol {a.tol:g}, median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""))
-    print("| trunk | nodes | tets | solver | ms/step | CG it/step | step ms / CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    rows = []
+    print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), warp {wp.__version__}, CG tol {a.tol:g}, "
+          f"median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""), flush=True)
+    print("| trunk | nodes | tets | dtype | preconditioner | graph | ms/step | CG it/step | ms per CG it "
+          "| floor per CG it [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
         eq = robot.equilibrium()
         u = np.full(robot.num_cables, 0.05)
-        sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, initial_positions=eq.positions)
-        ms, its = warm_time_steps(sim, u, a.steps)
-        floor = "-" if bw is None else f"{1e3 * cg_iteration_bytes(sim.model) / bw:.4f}"
-        per_it = f"{1e3 * ms / its:.3f}" if its else "-"
-        print(f"| ~{key} | {robot.num_nodes} | {robot.mesh.num_tets} | {sim.solver.linear_solver} | {1e3 * ms:.2f} | "
-              f"{its:.1f} | {per_it} | {floor} |", flush=True)
-    print("\n| trunk | B | nodes in batch | ms/step | robot-steps/s | CG it/step |")
-    print("| --- | --- | --- | --- | --- | --- |")
+        for dtype in a.dtypes:
+            for pre, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
+                sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol, linear_solver="warp-cg",
+                                   preconditioner=pre, dense_max_dofs=a.dense_max_dofs,
+                                   initial_positions=eq.positions, **({} if dev.is_cpu else dict(cuda_graph=graph)))
+                ms, its = measure(sim, u, a.steps)
+                floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
+                row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
+                           preconditioner=pre, graph=graph, ms_per_step=ms, cg_its_per_step=its,
+                           ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
+                rows.append(row)
+                print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {pre} | {graph} | {ms:.3f} | {its:.1f} | "
+                      f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
+                      flush=True)
+                del sim
+    print("\n| trunk | dtype | B | nodes in batch | preconditioner | ms/step | robot-steps/s | CG it/step "
+          "| ms per CG it | floor per CG it [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.batch_meshes:
-        q_eq = robot_for(key).equilibrium().positions  # every robot starts at its equilibrium
+        robot = robot_for(key)
+        q_eq = robot.equilibrium().positions  # every robot starts at its equilibrium
         for B in a.batches:
-            robots = [robot_for(key) for _ in range(B)]
-            joined, layout = batch(robots)
+            joined, layout = batch([robot] * B)
             rng = np.random.default_rng(B)
             u = rng.uniform(0.0, 0.1, joined.num_cables)
-            sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol,
-                               initial_positions=layout.join([q_eq] * B))
-            ms, its = warm_time_steps(sim, u, a.steps)
-            print(f"| ~{key} | {B} | {joined.num_nodes} | {1e3 * ms:.2f} | {B / ms:.0f} | {its:.1f} |", flush=True)
+            for dtype in a.dtypes:
+                sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol, linear_solver="warp-cg",
+                                   dense_max_dofs=a.dense_max_dofs, initial_positions=layout.join([q_eq] * B))
+                ms, its = measure(sim, u, a.steps)
+                floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
+                pre = sim.solver.preconditioner.name
+                row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes, preconditioner=pre,
+                           graph=sim.cuda_graph, ms_per_step=ms, robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its,
+                           ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
+                rows.append(row)
+                print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {pre} | {ms:.3f} | {1e3 * B / ms:.0f} | "
+                      f"{its:.1f} | {'-' if not its else f'{ms / its:.4f}'} | "
+                      f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
+                del sim
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(dict(date=time.strftime("%Y-%m-%d"), device=dev.name, warp=wp.__version__, tol=a.tol,
+                           copy_bandwidth_GBps=None if bw is None else bw / 1e9, rows=rows), f, indent=1)
 
 
 if __name__ == "__main__":

@@ -29,12 +29,12 @@ def rotation(axis, angle):
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-def rigidly_rotated_solver(device, storage, Q):
+def rigidly_rotated_solver(device, storage, Q, dtype="float64"):
     """A warp-cg solver with its matrix assembled at the rest shape turned by Q (no fixed nodes,
     so that the turned robot is unconstrained like the rest one)."""
     mesh = ws.meshes.beam(size=(0.05, 0.01, 0.01), cells=(6, 2, 2))
     robot = ws.SoftRobot(mesh, ws.Material(3e5, 0.45, 1000.0), rayleigh_mass=0.1, rayleigh_stiffness=0.05)
-    sim = ws.Simulator(robot, dt=0.01, device=device, linear_solver="warp-cg",
+    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver="warp-cg",
                        preconditioner="rotated-rest-inverse", preconditioner_storage=storage)
     s, m = sim.solver, sim.model
     s.prepare(0.01)
@@ -43,14 +43,14 @@ def rigidly_rotated_solver(device, storage, Q):
     return s, m
 
 
-@pytest.mark.parametrize("storage", ["float64", "float32"])
-def test_rotated_rest_inverse_is_exact_under_a_rigid_rotation(device, storage):
+@pytest.mark.parametrize("dtype, storage", [("float64", "float64"), ("float64", "float32"), ("float32", "float32")])
+def test_rotated_rest_inverse_is_exact_under_a_rigid_rotation(device, dtype, storage):
     Q = rotation([1.0, 2.0, 0.5], 1.1)
-    s, m = rigidly_rotated_solver(device, storage, Q)
+    s, m = rigidly_rotated_solver(device, storage, Q, dtype)
     P = s.preconditioner
     assert isinstance(P, RotatedRestInverse)
     R = P.R.numpy()
-    np.testing.assert_allclose(R, np.broadcast_to(Q, R.shape), atol=1e-10)
+    np.testing.assert_allclose(R, np.broadcast_to(Q, R.shape), atol=1e-10 if dtype == "float64" else 1e-5)
     A = s._scipy_matrix()
     x = np.random.default_rng(0).standard_normal(A.shape[0])
     r = wp.array((A @ x).reshape(-1, 3).astype(m.np_dtype), dtype=m.vec3, device=m.device)
@@ -58,7 +58,7 @@ def test_rotated_rest_inverse_is_exact_under_a_rigid_rotation(device, storage):
     P.operator.matvec(r, z, z, 1.0, 0.0)
     err = np.linalg.norm(z.numpy().ravel() - x) / np.linalg.norm(x)
     # rounding the stored inverse perturbs P A = I by about eps(storage) cond(A)
-    bound = 10 * np.finfo(storage).eps * np.linalg.cond(A.toarray())
+    bound = 10 * np.finfo(storage if dtype == "float64" else dtype).eps * np.linalg.cond(A.toarray())
     assert err < bound, (err, bound)
     if storage == "float64":
         assert err < 1e-9

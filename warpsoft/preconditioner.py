@@ -129,6 +129,9 @@ class RotatedRestInverse:
         self.t1_flat = self.t1.view(m.scalar).flatten()
         self.t2_flat = self.t2.view(m.scalar).flatten()
         self.rot = solver.rot
+        # volume weights of order one (raw volumes ~1e-9 m^3 underflow the polar factor's tests in float32)
+        vol = m.vol.numpy().astype(np.float64)
+        self.weights = wp.array((vol / vol.mean()).astype(m.np_dtype), dtype=m.scalar, device=dev)
         n3 = 3 * N
         self.operator = wla.LinearOperator((n3, n3), m.mat33, dev, self._matvec)
         self.nbytes = self.P.capacity
@@ -157,7 +160,7 @@ class RotatedRestInverse:
         """Nodal rotations from the element rotations of the last assembly (solver.rot)."""
         m, k = self.model, self.kernels
         self.acc.zero_()
-        wp.launch(k["accumulate_rotations"], m.num_tets, device=m.device, inputs=[m.tets, m.vol, self.rot, self.acc])
+        wp.launch(k["accumulate_rotations"], m.num_tets, device=m.device, inputs=[m.tets, self.weights, self.rot, self.acc])
         wp.launch(k["nodal_rotations"], m.num_nodes, device=m.device, inputs=[self.acc, m.polar_iterations, self.R])
 
     def _matvec(self, x, y, z, alpha, beta):
