@@ -23,7 +23,7 @@ from kernels.fem import fem_kernels
 @functools.lru_cache(maxsize=None)
 def precond_kernels(scalar, pscalar, robots_per_thread):
     """Kernels for state scalar type `scalar`, stored-inverse type `pscalar` and
-    `robots_per_thread` robots sharing each load of the inverse."""
+    `robots_per_thread` (RB) robots sharing each load of the inverse."""
     fk = fem_kernels(scalar)
     vec3, mat33 = fk["vec3"], fk["mat33"]
     polar_rotation = fk["polar_rotation"]
@@ -44,11 +44,25 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         i = wp.tid()
         out[i] = polar_rotation(acc[i], iterations)
 
+    vecRB = wp.types.vector(RB, scalar)
+
     @wp.kernel
-    def rotate_transpose(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
-        # out_i = R_i^T x_i
-        i = wp.tid()
-        out[i] = wp.transpose(R[i]) * x[i]
+    def rotate_transpose(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), nodes_per_robot: int,
+                         groups: int, out: wp.array(dtype=vecRB)):
+        # one thread per node p of the batch (robot b, node a): y = R_p^T x_p, stored DOF-major,
+        # robots interleaved: out[j groups + g][k] = y of robot b = g RB + k at its DOF j = 3 a + c,
+        # so that one load brings a DOF of RB robots (entries of missing robots stay zero)
+        p = wp.tid()
+        b = p // nodes_per_robot
+        a = p - b * nodes_per_robot
+        y = wp.transpose(R[p]) * x[p]
+        g = b // RB
+        k = b - g * RB
+        for c in range(3):
+            idx = (3 * a + c) * groups + g
+            v = out[idx]
+            v[k] = y[c]
+            out[idx] = v
 
     @wp.kernel
     def rotate_axpby(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), y: wp.array(dtype=vec3),
@@ -62,27 +76,23 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
             z[i] = rx + beta * y[i]
 
     @wp.kernel
-    def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=scalar), n: int, chunk: int,
-                    num_robots: int, out: wp.array(dtype=scalar)):
-        # out[b n + i] += sum_{j in chunk c} P[j, i] x[b n + j], for robots b = g RB .. g RB + RB - 1.
-        # P is symmetric: thread i reads column i, so a warp's loads of a row j are contiguous.
+    def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=vecRB), n: int, chunk: int,
+                    groups: int, num_robots: int, out: wp.array(dtype=scalar)):
+        # out[b n + i] += sum_{j in chunk c} P[j, i] x_b[j] for the RB robots b = g RB + k of group g
+        # (x as rotate_transpose stores it). P is symmetric: thread i reads column i, so a warp's
+        # loads of row j are contiguous; one load of P serves RB robots.
         c, g, i = wp.tid()
         j0 = c * chunk
         j1 = wp.min(j0 + chunk, n)
-        acc = wp.vector(dtype=scalar, length=RB)
-        b0 = g * RB
+        acc = vecRB()
         for j in range(j0, j1):
-            p = scalar(P[j, i])
-            for k in range(RB):
-                b = b0 + k
-                if b < num_robots:
-                    acc[k] = acc[k] + p * x[b * n + j]
+            acc = acc + scalar(P[j, i]) * x[j * groups + g]
         for k in range(RB):
-            b = b0 + k
+            b = g * RB + k
             if b < num_robots:
                 wp.atomic_add(out, b * n + i, acc[k])
 
-    return dict(accumulate_rotations=accumulate_rotations, nodal_rotations=nodal_rotations,
+    return dict(vecRB=vecRB, accumulate_rotations=accumulate_rotations, nodal_rotations=nodal_rotations,
                 rotate_transpose=rotate_transpose, rotate_axpby=rotate_axpby, dense_apply=dense_apply)
 
 

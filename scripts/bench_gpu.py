@@ -12,8 +12,9 @@ rotated rest-shape inverse, warpsoft.preconditioner) and, on CUDA, the step repl
 graph or launched from Python with CG's host check every 10 iterations.
 
 Part 2, batches: B copies of the 709- and 1577-node trunks (tensions uniform in [0, 0.1] N per
-cable) as one block-diagonal system (warpsoft.batch) with the default solver (on CUDA: the shared
-rotated rest inverse, CUDA graph): robot-steps per second for each B.
+cable) as one block-diagonal system (warpsoft.batch) with the default solver (on CUDA: warp-cg with
+the shared rotated rest inverse, CUDA graph; on the CPU CG on a lagged sparse LU): robot-steps
+per second for each B.
 
     python scripts/bench_gpu.py --device cuda:0 [--dtypes float32 float64] [--steps 20] [--sizes ...]
         [--batches 1 16 256 1024] [--json out.json]
@@ -82,10 +83,13 @@ def robot_for(key):
 
 
 def variants(device, dofs, dense_max_dofs):
-    """(preconditioner, cuda_graph) pairs compared for one robot."""
+    """(linear solver, preconditioner, cuda_graph) compared for one robot: on the CPU its default
+    solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the robot is small
+    enough, the rotated rest inverse, each replayed as a graph or launched from Python."""
+    if wp.get_device(device).is_cpu:
+        return [("scipy-lagged-lu", "-", False)]
     pre = ["block-jacobi"] + (["rotated-rest-inverse"] if dofs <= dense_max_dofs else [])
-    graphs = [False] if wp.get_device(device).is_cpu else [False, True]
-    return [(p, g) for p in pre for g in graphs]
+    return [("warp-cg", p, g) for p in pre for g in (False, True)]
 
 
 def main(argv=None):
@@ -105,25 +109,26 @@ def main(argv=None):
     rows = []
     print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), warp {wp.__version__}, CG tol {a.tol:g}, "
           f"median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""), flush=True)
-    print("| trunk | nodes | tets | dtype | preconditioner | graph | ms/step | CG it/step | ms per CG it "
+    print("| trunk | nodes | tets | dtype | solver | preconditioner | graph | ms/step | CG it/step | ms per CG it "
           "| floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
         eq = robot.equilibrium()
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for pre, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
-                sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol, linear_solver="warp-cg",
-                                   preconditioner=pre, dense_max_dofs=a.dense_max_dofs,
-                                   initial_positions=eq.positions, **({} if dev.is_cpu else dict(cuda_graph=graph)))
+            for solver, pre, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
+                opts = dict(linear_solver=solver) if dev.is_cpu else dict(
+                    linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, cuda_graph=graph)
+                sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
+                                   initial_positions=eq.positions, **opts)
                 ms, its = measure(sim, u, a.steps)
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
-                           preconditioner=pre, graph=graph, ms_per_step=ms, cg_its_per_step=its,
+                           solver=solver, preconditioner=pre, graph=graph, ms_per_step=ms, cg_its_per_step=its,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
-                print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {pre} | {graph} | {ms:.3f} | {its:.1f} | "
+                print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {graph} | {ms:.3f} | {its:.1f} | "
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
                 del sim
@@ -138,11 +143,12 @@ def main(argv=None):
             rng = np.random.default_rng(B)
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
-                sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol, linear_solver="warp-cg",
-                                   dense_max_dofs=a.dense_max_dofs, initial_positions=layout.join([q_eq] * B))
+                opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs)
+                sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
+                                   initial_positions=layout.join([q_eq] * B), **opts)
                 ms, its = measure(sim, u, a.steps)
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
-                pre = sim.solver.preconditioner.name
+                pre = sim.solver.preconditioner.name if sim.solver.preconditioner else sim.solver.linear_solver
                 row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes, preconditioner=pre,
                            graph=sim.cuda_graph, ms_per_step=ms, robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)

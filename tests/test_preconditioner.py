@@ -194,3 +194,28 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
     sim = ws.Simulator(beam(), dt=0.01, linear_solver="warp-cg", dense_max_dofs=30)
     sim.solver.prepare(0.01)
     assert isinstance(sim.solver.preconditioner, BlockJacobi)
+
+
+@pytest.mark.parametrize("robots_per_thread", [None, 2])
+def test_batched_dense_product_matches_numpy(device, robots_per_thread):
+    """z_b = R_b A_0^{-1} R_b^T r_b for every robot b of a batch, whatever the grouping of robots
+    per thread (2 per thread leaves a padded group of one)."""
+    joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-10)
+    s, m = sim.solver, sim.model
+    P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage="float64", robots_per_thread=robots_per_thread)
+    sim.run(0.05, tensions=[0.2, 0.1, 0.0, 0.3, 0.05])  # bent: the nodal rotations are not the identity
+    R = P.R.numpy()
+    assert np.abs(R - np.eye(3)).max() > 1e-3
+    r = np.random.default_rng(3).standard_normal((m.num_nodes, 3))
+    y = np.random.default_rng(4).standard_normal((m.num_nodes, 3))
+    z = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
+    P.operator.matvec(wp.array(r, dtype=m.vec3, device=m.device), wp.array(y, dtype=m.vec3, device=m.device),
+                      z, 2.0, 0.5)
+    A0inv = P.P.numpy()
+    n = A0inv.shape[0] // 3
+    for b in range(5):
+        sl = layout.nodes(b)
+        rt = np.einsum("nji,nj->ni", R[sl], r[sl]).ravel()
+        ref = 2.0 * np.einsum("nij,nj->ni", R[sl], (A0inv @ rt).reshape(n, 3)) + 0.5 * y[sl]
+        np.testing.assert_allclose(z.numpy()[sl], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())

@@ -94,12 +94,13 @@ class RotatedRestInverse:
         h: the time step [s] A_0 is built for.
         storage: scalar type of the stored dense inverse, "float32" (default: half the bytes
             per CG iteration; a preconditioner needs no more) or "float64".
-        robots_per_thread: robots of a batch sharing each load of A_0^{-1} in one thread.
+        robots_per_thread: robots of a batch sharing each load of A_0^{-1} in one thread
+            (default: all of them up to 8).
     """
 
     name = "rotated-rest-inverse"
 
-    def __init__(self, solver, h, *, storage="float32", robots_per_thread=4):
+    def __init__(self, solver, h, *, storage="float32", robots_per_thread=None):
         m = self.model = solver.model
         blocks = _robot_blocks(m)
         if blocks is None:
@@ -112,7 +113,7 @@ class RotatedRestInverse:
         pscalar = wp.float32 if storage == "float32" else wp.float64
         self.h = float(h)
         self.storage = storage
-        RB = 1 if self.num_robots == 1 else int(robots_per_thread)
+        RB = min(self.num_robots, 8) if robots_per_thread is None else int(robots_per_thread)
         self.kernels = precond_kernels(m.scalar, pscalar, RB)
         self.groups = (self.num_robots + RB - 1) // RB
         # columns per thread: enough threads (~2^18) to cover the card's latency, few atomics
@@ -124,9 +125,9 @@ class RotatedRestInverse:
         self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
         self.R = wp.zeros(N, dtype=m.mat33, device=dev)
         self.R.assign(np.tile(np.eye(3), (N, 1, 1)).astype(m.np_dtype))
-        self.t1 = wp.zeros(N, dtype=m.vec3, device=dev)
+        # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
+        self.t1 = wp.zeros(n * self.groups, dtype=self.kernels["vecRB"], device=dev)
         self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)
-        self.t1_flat = self.t1.view(m.scalar).flatten()
         self.t2_flat = self.t2.view(m.scalar).flatten()
         self.rot = solver.rot
         # volume weights of order one (raw volumes ~1e-9 m^3 underflow the polar factor's tests in float32)
@@ -166,10 +167,11 @@ class RotatedRestInverse:
     def _matvec(self, x, y, z, alpha, beta):
         m, k = self.model, self.kernels
         n = 3 * self.robot_nodes
-        wp.launch(k["rotate_transpose"], m.num_nodes, device=m.device, inputs=[self.R, x, self.t1])
+        wp.launch(k["rotate_transpose"], m.num_nodes, device=m.device,
+                  inputs=[self.R, x, self.robot_nodes, self.groups, self.t1])
         self.t2.zero_()
         wp.launch(k["dense_apply"], (self.chunks, self.groups, n), device=m.device,
-                  inputs=[self.P, self.t1_flat, n, self.chunk, self.num_robots, self.t2_flat])
+                  inputs=[self.P, self.t1, n, self.chunk, self.groups, self.num_robots, self.t2_flat])
         wp.launch(k["rotate_axpby"], m.num_nodes, device=m.device,
                   inputs=[self.R, self.t2, y, m.scalar(alpha), m.scalar(beta), z])
 
