@@ -83,7 +83,7 @@ def robot_for(key):
 
 
 def variants(device, dofs, dense_max_dofs):
-    """(linear solver, preconditioner, cuda_graph) compared for one robot: on the CPU its default
+    """(linear solver, preconditioner, graph) compared for one robot: on the CPU its default
     solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the robot is small
     enough, the rotated rest inverse, each replayed as a graph or launched from Python."""
     if wp.get_device(device).is_cpu:
@@ -119,7 +119,7 @@ def main(argv=None):
         for dtype in a.dtypes:
             for solver, pre, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
-                    linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, cuda_graph=graph)
+                    linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph)
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    initial_positions=eq.positions, **opts)
                 ms, its = measure(sim, u, a.steps)
@@ -150,7 +150,7 @@ def main(argv=None):
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 pre = sim.solver.preconditioner.name if sim.solver.preconditioner else sim.solver.linear_solver
                 row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes, preconditioner=pre,
-                           graph=sim.cuda_graph, ms_per_step=ms, robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its,
+                           graph=sim.graph, ms_per_step=ms, robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
                 print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {pre} | {ms:.3f} | {1e3 * B / ms:.0f} | "

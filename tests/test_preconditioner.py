@@ -139,18 +139,17 @@ def test_device_side_step_refuses_host_work(device):
             lu.solver.step(lu._states[0], lu._states[1], lu.control, lu.dt, device_side=True)
 
 
-def test_cuda_graph_replay_matches_uncaptured_steps(device):
-    """On CUDA the captured, replayed step equals the uncaptured one; elsewhere asking for it says why not."""
-    if device == "cpu":
-        with pytest.raises(ws.ModelError, match="CUDA device"):
-            ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", cuda_graph=True)
-        assert ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg").cuda_graph is False
-        return
+def test_graph_replay_matches_uncaptured_steps(device):
+    """The captured, replayed step (a CUDA graph, or Warp's CPU graph on the cpu device) equals the
+    uncaptured one; a solver that needs the host cannot be captured, and says so."""
+    with pytest.raises(ws.ModelError, match="graph=True needs linear_solver='warp-cg'"):
+        ws.Simulator(beam(), dt=0.01, linear_solver="scipy-direct", graph=True)
+    assert ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg").graph is (device != "cpu")
     runs = {}
     for graph in (False, True):
-        sim = ws.Simulator(beam(), dt=0.01, device=device, tol=1e-11, cuda_graph=graph)
+        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-11, graph=graph)
         runs[graph] = sim.run(0.2, tensions=lambda t, s: [0.05 + 0.05 * np.sin(20 * t)])
-        assert sim.cuda_graph is graph and (len(sim._graphs) == 2) is graph
+        assert sim.graph is graph and (len(sim._graphs) == 2) is graph
     d = np.abs(runs[False].positions - runs[False].positions[0]).max()
     assert np.abs(runs[True].positions - runs[False].positions).max() <= 1e-9 * d
     assert runs[True].info["linear_iterations"] > 0

@@ -27,7 +27,7 @@ on the CPU):
   whole step stays on the device. With `device_side=True` a step makes no host
   synchronisation at all (CG stops on a device-side test, iterations and
   unconverged solves are counted on the device), so it can be captured in a
-  CUDA graph (Simulator(cuda_graph=...)).
+  CUDA graph (Simulator(graph=...)).
 Soft robots make M + h D + h^2 K stiffness-dominated (the SoftRobots trunk at
 h = 0.01 s needs about 1700 block-Jacobi CG iterations at a relative tolerance
 of 1e-8), which is why the CPU default leans on a factorisation and the GPU

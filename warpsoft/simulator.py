@@ -27,18 +27,18 @@ class Simulator:
         pull_only: clamp negative cable tensions at 0 (cables only pull); by
             default they are allowed (the paper's idealisation) and counted.
         initial_positions, initial_velocities: (N, 3) [m], [m/s]; default rest, 0.
-        cuda_graph: capture each step (assembly, preconditioned CG with a device-side
-            stopping test, cable forces, an explicit controller's kernels) once as a CUDA
-            graph and replay it, so a step makes no host synchronisation. None (default):
-            on CUDA devices that support conditional graph nodes (CUDA 12.4+ driver) with
-            warp-cg. A step that cannot be captured (host-side implicit feedback) runs
-            uncaptured.
+        graph: capture each step (assembly, preconditioned CG with a device-side
+            stopping test, cable forces, an explicit controller's kernels) once as a graph
+            and replay it, so a step makes no host synchronisation. None (default): on CUDA
+            devices that support conditional graph nodes (CUDA 12.4+ driver) with warp-cg.
+            True on the cpu device uses Warp's experimental CPU graph capture (warp-cg).
+            A step that cannot be captured (host-side implicit feedback) runs uncaptured.
         **solver_options: passed to `ImplicitEuler` (newton_iterations,
             linear_solver, tol, max_iterations, max_speed, preconditioner, ...).
     """
 
     def __init__(self, robot, dt=0.01, device="cpu", dtype="float64", *, pull_only=False,
-                 initial_positions=None, initial_velocities=None, cuda_graph=None, **solver_options):
+                 initial_positions=None, initial_velocities=None, graph=None, **solver_options):
         if not (np.isfinite(dt) and dt > 0):
             raise ModelError(f"Simulator: dt must be a positive time step in seconds; got {dt!r}")
         self.robot = robot.freeze()
@@ -49,13 +49,15 @@ class Simulator:
         self.control = self.model.control()
         self._states = [self.model.state(), self.model.state()]
         dev = self.model.device
-        can_capture = dev.is_cuda and self.solver.linear_solver == "warp-cg" and wp.is_conditional_graph_supported()
-        if cuda_graph and not can_capture:
+        warp_cg = self.solver.linear_solver == "warp-cg"
+        conditional = dev.is_cpu or wp.is_conditional_graph_supported()
+        if graph and not (warp_cg and conditional):
             raise ModelError(
-                f"cuda_graph=True needs a CUDA device with conditional graph nodes (CUDA 12.4+ driver) and "
-                f"linear_solver='warp-cg'; got device {dev}, solver {self.solver.linear_solver!r}"
+                f"graph=True needs linear_solver='warp-cg' and, on CUDA, conditional graph nodes (CUDA 12.4+ "
+                f"driver); got solver {self.solver.linear_solver!r} on {dev}"
+                + ("" if conditional else " without conditional graph support")
             )
-        self.cuda_graph = can_capture if cuda_graph is None else bool(cuda_graph)
+        self.graph = (dev.is_cuda and warp_cg and conditional) if graph is None else bool(graph)
         self._graphs = {}  # (input state index, feedback) -> captured step
         self._loaded = False  # Warp modules of the device-side step loaded (a first uncaptured step ran)
         self.reset(initial_positions, initial_velocities)
@@ -129,7 +131,7 @@ class Simulator:
             if self.robot.num_cables:
                 self.control.tensions.assign(u.astype(self.model.np_dtype))
         s_in, s_out = self._states
-        if self.cuda_graph and not getattr(feedback, "implicit", False):
+        if self.graph and not getattr(feedback, "implicit", False):
             self._graph_step(s_in, s_out, feedback)
         else:
             self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback)
