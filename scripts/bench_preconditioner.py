@@ -1,0 +1,83 @@
+"""CG iterations of the implicit step under several preconditioners (CPU, scipy), to choose the GPU's.
+
+The generated trunk (preset "softrobots" or "paper") starts at its static equilibrium, cable 0 pulls
+with `--tension` N for 40 steps and is released for 20 (dt = 0.01 s). At a few steps the step
+matrix A and right-hand side b are taken from the simulation and A x = b is solved by scipy's CG
+to a relative residual of 1e-6 with:
+- Jacobi (diagonal of A);
+- the step-0 inverse (a lagged factorisation that is never refreshed);
+- the rest-shape inverse A_0^{-1};
+- the rotated rest-shape inverse R A_0^{-1} R^T, R one rotation per node (the polar factor of the
+  volume-weighted sum of the rotations of its tetrahedra), computed here in numpy, independently
+  of warpsoft.preconditioner, which implements it on the device.
+
+    python scripts/bench_preconditioner.py [--preset softrobots] [--tension 2.0]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+import warpsoft as ws
+
+from bench_step import generated_trunk
+
+
+def cg_iterations(A, b, apply):
+    count = [0]
+    M = spla.LinearOperator(A.shape, matvec=apply)
+    spla.cg(A, b, rtol=1e-6, atol=0.0, maxiter=5000, M=M, callback=lambda _: count.__setitem__(0, count[0] + 1))
+    return count[0]
+
+
+def nodal_rotations(robot, element_rotations):
+    acc = np.zeros((robot.num_nodes, 3, 3))
+    for j in range(4):
+        np.add.at(acc, robot.mesh.tets[:, j], element_rotations * robot.volumes[:, None, None])
+    U, _, Vt = np.linalg.svd(acc)
+    return U @ Vt
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="softrobots")
+    ap.add_argument("--tension", type=float, default=2.0)
+    a = ap.parse_args(argv)
+    robot = generated_trunk(a.preset)
+    eq = robot.equilibrium()
+    h = 0.01
+    sim = ws.Simulator(robot, dt=h, linear_solver="scipy-direct", initial_positions=eq.positions)
+    s, m = sim.solver, sim.model
+    s.assemble(m.X, sim.state.v, m.X, sim.control.tensions, h, first=True)
+    A_rest_inv = np.linalg.inv(s._scipy_matrix().toarray())
+    u = np.zeros(robot.num_cables)
+    u[0] = a.tension
+    lagged = None
+    print(f"# {time.strftime('%Y-%m-%d')}, generated trunk '{a.preset}' ({robot.num_nodes} nodes), cable 0 at "
+          f"{a.tension} N for 40 steps then released, dt = {h} s, CG to 1e-6")
+    print("| step | max nodal rotation [deg] | Jacobi | step-0 inverse | rest inverse | rotated rest inverse |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for i in range(60):
+        sim.step(u if i < 40 else np.zeros_like(u))
+        if i not in (0, 10, 20, 39, 45, 59):
+            continue
+        A = s._scipy_matrix().tocsr()
+        b = s.rhs.numpy().ravel().copy()
+        if lagged is None:
+            lagged = np.linalg.inv(A.toarray())
+        R = nodal_rotations(robot, s.rot.numpy())
+        Rb = sp.block_diag(list(R), format="csr")
+        d = A.diagonal()
+        angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))).max()
+        its = [cg_iterations(A, b, lambda x: x / d), cg_iterations(A, b, lambda x: lagged @ x),
+               cg_iterations(A, b, lambda x: A_rest_inv @ x),
+               cg_iterations(A, b, lambda x: Rb @ (A_rest_inv @ (Rb.T @ x)))]
+        print(f"| {i} | {angle:.0f} | " + " | ".join(str(k) for k in its) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
