@@ -74,4 +74,36 @@ def cable_kernels(scalar):
             scatter(f, a, u * t, point_nodes, point_weights)
             scatter(f, b, -u * t, point_nodes, point_weights)
 
-    return dict(vec3=vec3, vec4=vec4, cable_forces=cable_forces)
+    @wp.kernel
+    def actuation_columns(
+        x: wp.array(dtype=vec3),
+        seg_a: wp.array(dtype=wp.int32),
+        seg_b: wp.array(dtype=wp.int32),
+        seg_cable: wp.array(dtype=wp.int32),
+        point_nodes: wp.array2d(dtype=wp.int32),
+        point_weights: wp.array(dtype=vec4),
+        point_rest: wp.array(dtype=vec3),
+        U: wp.array2d(dtype=vec3),
+    ):
+        """U[c] += the force of cable c per unit tension, H(x)^T e_c [N/N] (U zeroed before)."""
+        s = wp.tid()
+        a = seg_a[s]
+        b = seg_b[s]
+        d = point_position(x, b, point_nodes, point_weights, point_rest) - point_position(
+            x, a, point_nodes, point_weights, point_rest)
+        ls = wp.length(d)
+        c = seg_cable[s]
+        if ls > scalar(0.0):
+            t = d / ls
+            for side in range(2):
+                p = a
+                sign = scalar(1.0)
+                if side == 1:
+                    p = b
+                    sign = scalar(-1.0)
+                if point_nodes[p, 0] >= 0:
+                    w = point_weights[p]
+                    for k in range(4):
+                        wp.atomic_add(U, c, point_nodes[p, k], (sign * w[k]) * t)
+
+    return dict(vec3=vec3, vec4=vec4, cable_forces=cable_forces, actuation_columns=actuation_columns)

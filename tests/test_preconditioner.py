@@ -125,18 +125,45 @@ def test_device_side_step_counts_unconverged_solves_and_reports_the_failing_step
     assert speeds[first] > limit and s.failed_step() == first, (speeds, s.failed_step())
 
 
-def test_device_side_step_refuses_host_work(device):
-    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg")
+def test_device_side_step_refuses_host_solvers():
+    lu = ws.Simulator(beam(), dt=0.01)
+    with pytest.raises(ws.ModelError, match="warp-cg"):
+        lu.solver.step(lu._states[0], lu._states[1], lu.control, lu.dt, device_side=True)
 
-    class Implicit:
-        implicit = True
 
-    with pytest.raises(ws.ModelError, match="implicit feedback"):
-        sim.solver.step(sim._states[0], sim._states[1], sim.control, sim.dt, feedback=Implicit(), device_side=True)
-    if device == "cpu":
-        lu = ws.Simulator(beam(), dt=0.01)
-        with pytest.raises(ws.ModelError, match="warp-cg"):
-            lu.solver.step(lu._states[0], lu._states[1], lu.control, lu.dt, device_side=True)
+def feedback_beam_and_gain():
+    """The beam with two cables and a stiff collocated damping gain u = u0 - c H v (as in test_feedback)."""
+    from test_feedback import collocated_damping, robot_and_basis
+
+    robot, lin, Wb = robot_and_basis()
+    return robot, lin, Wb, collocated_damping(lin, Wb, 5.0)
+
+
+@pytest.mark.parametrize("graph", [False, True])
+def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, graph):
+    """The implicit feedback's Woodbury solve as device work (captured in the graph) gives the host
+    solve's trajectory and applied tensions; the exact reference is the sparse-LU host solve."""
+    from warpsoft.feedback import StateFeedback
+
+    robot, lin, Wb, Lg = feedback_beam_and_gain()
+    q_start = robot.equilibrium([0.3, 0.1]).positions
+    runs = {}
+    for name, opts in (("lu", dict(linear_solver="scipy-direct")),
+                       ("device", dict(device=device, linear_solver="warp-cg", tol=1e-12, graph=graph))):
+        sim = ws.Simulator(robot, dt=0.01, initial_positions=q_start, **opts)
+        fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0)
+        if name == "device":
+            sim.solver.prepare(sim.dt)
+            # every step of the run goes through the device-side path (graph or not)
+            orig = fb.implicit_solve
+            fb.implicit_solve = lambda solver, h, device_side=False: orig(solver, h, device_side=True)
+        runs[name] = sim.run(0.2, tensions=fb)
+        assert (len(sim._graphs) == 2) is (graph and name == "device")
+    ref, got = runs["lu"], runs["device"]
+    d = np.abs(ref.positions - ref.positions[0]).max()
+    assert d > 1e-4
+    assert np.abs(got.positions - ref.positions).max() <= 1e-8 * d
+    np.testing.assert_allclose(got.tensions, ref.tensions, atol=1e-8 * np.abs(ref.tensions).max())
 
 
 def test_graph_replay_matches_uncaptured_steps(device):

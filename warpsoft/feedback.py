@@ -81,6 +81,8 @@ class StateFeedback:
         self.chunk = 256
         self.chunks = (N3 + self.chunk - 1) // self.chunk
         self._u_applied = None
+        self._u_applied_device = False  # the last implicit step ran on the device (u in self.u_applied)
+        self._device = None  # buffers of the device-side Woodbury solve, made on first use
         self.steps = 0
 
     # ------------------------------------------------------------ per step
@@ -100,9 +102,14 @@ class StateFeedback:
         self._tensions = tensions
         if not self.implicit:
             self._u_applied = None
+            self._u_applied_device = False
 
-    def implicit_solve(self, solver, h):
-        """Solve (A - U G) dv = rhs by Woodbury (m extra solves of A)."""
+    def implicit_solve(self, solver, h, device_side=False):
+        """Solve (A - U G) dv = rhs by Woodbury (m extra solves of A). `device_side`: on the
+        simulation's device with warp-cg, without a host synchronisation (capturable)."""
+        if device_side:
+            return self._implicit_solve_device(solver, h)
+        self._u_applied_device = False
         model = self.model
         y = solver.y.numpy().astype(np.float64)
         U = h * self.robot.actuation_matrix(y).T  # (3N, m): force per unit tension
@@ -134,6 +141,50 @@ class StateFeedback:
         self._u_applied = u_k + G @ dv
         return its
 
+    def _implicit_solve_device(self, solver, h):
+        """The Woodbury solve as device work only: U = h H(y)^T (fixed rows zero) by one cable
+        kernel, x0 = A^{-1} rhs and Y = A^{-1} U by m + 1 device-side CG solves, the m x m system
+        (I - G Y) w = G x0 in one thread, dv = x0 + Y w, u = u_k + G dv."""
+        model, k, dev = self.model, self.kernels, self.model.device
+        m, N, S = self.m, model.num_nodes, model.scalar
+        if solver.linear_solver != "warp-cg":
+            raise ModelError("the device-side implicit feedback needs linear_solver='warp-cg'")
+        if self._device is None:
+            arr = lambda a: wp.array(np.ascontiguousarray(a, dtype=model.np_dtype), dtype=S, device=dev)
+            self._device = dict(
+                Gv=arr(self.Gv), Gd=arr(self.Gd), U=wp.zeros((m, N), dtype=model.vec3, device=dev),
+                Y=wp.zeros((m, N), dtype=model.vec3, device=dev), GY=wp.zeros(m * m, dtype=S, device=dev),
+                Gx=wp.zeros(m, dtype=S, device=dev), work=wp.zeros((m, m + 1), dtype=S, device=dev),
+                w=wp.zeros(m, dtype=S, device=dev), u=wp.zeros(max(m, 1), dtype=S, device=dev))
+        d = self._device
+        if m == 0:
+            return solver.solve(device_side=True)
+        d["U"].zero_()
+        wp.launch(model.cable_kernels["actuation_columns"], model.num_segments, device=dev, inputs=[
+            solver.y, model.seg_a, model.seg_b, model.seg_cable, model.point_nodes, model.point_weights,
+            model.point_rest, d["U"]])
+        wp.launch(k["scale_free_columns"], (m, N), device=dev, inputs=[d["U"], model.fixed, S(h)])
+        its = solver.solve(device_side=True)  # x0 in solver.dv
+        d["Y"].zero_()
+        for c in range(m):
+            its += solver.solve(device_side=True, b=d["U"][c], x=d["Y"][c])
+        d["GY"].zero_()
+        d["Gx"].zero_()
+        dots = dict(dim=(m, self.chunks), device=dev)
+        for c in range(m):
+            wp.launch(k["gain_dot"], **dots, inputs=[d["Gv"], d["Gd"], S(h), self.saturated, d["Y"][c], self.chunk,
+                                                     d["GY"], c * m])
+        wp.launch(k["gain_dot"], **dots, inputs=[d["Gv"], d["Gd"], S(h), self.saturated, solver.dv, self.chunk,
+                                                 d["Gx"], 0])
+        wp.launch(k["woodbury_weights"], 1, device=dev, inputs=[d["GY"], d["Gx"], m, d["work"], d["w"]])
+        wp.launch(k["woodbury_update"], N, device=dev, inputs=[d["Y"], d["w"], m, solver.dv])
+        d["Gx"].zero_()  # now G dv
+        wp.launch(k["gain_dot"], **dots, inputs=[d["Gv"], d["Gd"], S(h), self.saturated, solver.dv, self.chunk,
+                                                 d["Gx"], 0])
+        wp.launch(k["add_vectors"], m, device=dev, inputs=[self._tensions, d["Gx"], d["u"]])
+        self._u_applied_device = True
+        return its
+
     # ------------------------------------------------------------ records
     def reset_counters(self):
         self.saturated_count.zero_()
@@ -144,6 +195,8 @@ class StateFeedback:
                     feedback="implicit" if self.implicit else "explicit")
 
     def last_tensions(self):
+        if self._u_applied_device:
+            return self._device["u"].numpy()[: self.m].astype(np.float64)
         if self._u_applied is not None:
             return self._u_applied.copy()
         return self._tensions.numpy()[: self.m].astype(np.float64)

@@ -204,15 +204,16 @@ class ImplicitEuler:
 
         return spla.LinearOperator(A.shape, matvec=apply, dtype=np.float64)
 
-    def solve(self, rhs_np_list=None, device_side=False):
+    def solve(self, rhs_np_list=None, device_side=False, b=None, x=None):
         """Solve A dv = rhs in place (self.dv); returns the iteration count.
 
         With `rhs_np_list` (host vectors, cpu solvers only) solves for those
         instead and returns (solutions, iterations). `device_side` (warp-cg):
-        no host synchronisation; the iterations go to `device_counts` and 0 is returned."""
+        no host synchronisation; the iterations go to `device_counts` and 0 is returned;
+        `b`, `x` (device arrays like rhs, dv) replace rhs and dv there."""
         m = self.model
         if self.linear_solver == "warp-cg":
-            return self._warp_solve(device_side)
+            return self._warp_solve(device_side, b, x)
         A = self._scipy_matrix()
         if self.linear_solver in ("scipy-direct", "scipy-lagged-lu"):
             return self._solve_lu(A, rhs_np_list)
@@ -247,11 +248,11 @@ class ImplicitEuler:
                 M=self.preconditioner.operator, check_every=check_every, run=False)
         return cg
 
-    def _warp_solve(self, device_side):
+    def _warp_solve(self, device_side, b=None, x=None):
         if self.preconditioner is None:
             raise ModelError("ImplicitEuler.prepare(h) must run before a warp-cg solve")
         if device_side:
-            its, r_sq, atol_sq = self._cg_functor(0)()
+            its, r_sq, atol_sq = self._cg_functor(0)(b=b, x=x)
             wp.launch(count_solve, atol_sq.shape[0], device=self.model.device,
                       inputs=[its, r_sq, atol_sq, self.device_counts])
             return 0
@@ -361,18 +362,16 @@ class ImplicitEuler:
 
         `feedback` (optional): an object with `update_tensions(q, v, h, tensions)`
         (a device-side kernel launch writing u) and, for the implicit treatment,
-        `implicit_solve(solver, h)`. `device_side=True` (warp-cg, no implicit
-        feedback): the step launches device work only, no host synchronisation,
-        so that it can be captured in a CUDA graph; call `prepare(dt)` first.
+        `implicit_solve(solver, h, device_side)`. `device_side=True` (warp-cg):
+        the step launches device work only, no host synchronisation, so that it
+        can be captured in a CUDA graph; call `prepare(dt)` first.
         Returns the linear-solve iteration count (0 when device_side: see total_iterations).
         """
         m, k, dev = self.model, self.model.kernels, self.model.device
         h = float(dt)
         implicit_fb = feedback is not None and getattr(feedback, "implicit", False)
-        if device_side and (self.linear_solver != "warp-cg" or implicit_fb):
-            raise ModelError("a device-side step needs linear_solver='warp-cg' and no implicit feedback "
-                             f"(got {self.linear_solver!r}{', implicit feedback' if implicit_fb else ''}); "
-                             "build the StateFeedback with implicit=False to capture the controller")
+        if device_side and self.linear_solver != "warp-cg":
+            raise ModelError(f"a device-side step needs linear_solver='warp-cg'; got {self.linear_solver!r}")
         self.prepare(h)
         wp.copy(self.v_k, state_in.v)
         wp.copy(self.y, state_in.q)
@@ -382,7 +381,7 @@ class ImplicitEuler:
                 feedback.update_tensions(state_in.q, self.v_k, h, control.tensions)
             self.assemble(state_in.q, self.v_k, self.y, control.tensions, h, first=(it == 0))
             if implicit_fb:
-                its += feedback.implicit_solve(self, h)
+                its += feedback.implicit_solve(self, h, device_side=device_side)
             else:
                 its += self.solve(device_side=device_side)
             wp.launch(k["update_state"], m.num_nodes, device=dev,

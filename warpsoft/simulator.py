@@ -32,7 +32,7 @@ class Simulator:
             and replay it, so a step makes no host synchronisation. None (default): on CUDA
             devices that support conditional graph nodes (CUDA 12.4+ driver) with warp-cg.
             True on the cpu device uses Warp's experimental CPU graph capture (warp-cg).
-            A step that cannot be captured (host-side implicit feedback) runs uncaptured.
+            A controller's implicit (Woodbury) treatment is captured too.
         **solver_options: passed to `ImplicitEuler` (newton_iterations,
             linear_solver, tol, max_iterations, max_speed, preconditioner, ...).
     """
@@ -131,7 +131,7 @@ class Simulator:
             if self.robot.num_cables:
                 self.control.tensions.assign(u.astype(self.model.np_dtype))
         s_in, s_out = self._states
-        if self.graph and not getattr(feedback, "implicit", False):
+        if self.graph:
             self._graph_step(s_in, s_out, feedback)
         else:
             self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback)
