@@ -125,3 +125,26 @@ def test_trajectory_records_state_and_cables(device):
     np.testing.assert_allclose(tr.cable_paths[0][-1], robot.cables[0].positions(tr.positions[-1]))
     # the fixed base does not move
     assert np.abs(tr.positions[:, robot.fixed_nodes] - robot.mesh.nodes[robot.fixed_nodes]).max() == 0.0
+
+
+def test_tension_callback_sees_the_current_state(device):
+    """A host callback u(t, state) gets the state the step starts from (read lazily from the
+    device): here a numpy damping law of the tip's vertical velocity, checked against the record."""
+    robot = beam_robot(alpha=0.1, beta=0.01)
+    tip = int(np.argmax(robot.mesh.nodes[:, 0]))
+    seen = []
+
+    def u(t, state):
+        seen.append((t, state.step, state.positions.copy(), state.velocities[tip, 1]))
+        return [0.1 - 2.0 * state.velocities[tip, 1]]
+
+    sim = ws.Simulator(robot, dt=0.01, device=device, **exact(device))
+    tr = sim.run(0.1, tensions=u)
+    assert len(seen) == 10  # the first sample's u is reused by the first step
+    for k, (t, step, q, vy) in enumerate(seen):
+        assert step == k and np.isclose(t, tr.times[k])
+        np.testing.assert_allclose(q, tr.positions[k], rtol=0, atol=1e-15)
+        # the sample after a step records the tensions applied over it
+        np.testing.assert_allclose(tr.tensions[k + 1], [0.1 - 2.0 * vy])
+    # the law's tension [N] changed with the motion, so each step's state was read anew
+    assert np.ptp(tr.tensions[:, 0]) > 1e-6

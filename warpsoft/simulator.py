@@ -1,9 +1,9 @@
 """`Simulator`: the friendly front of a robot's Model, State, Control and solver."""
 from __future__ import annotations
 
+import functools
 import logging
 import time as _time
-from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
@@ -60,6 +60,7 @@ class Simulator:
         self.graph = (dev.is_cuda and warp_cg and conditional) if graph is None else bool(graph)
         self._graphs = {}  # (input state index, feedback) -> captured step
         self._loaded = False  # Warp modules of the device-side step loaded (a first uncaptured step ran)
+        self._assigned_u = None  # the host tensions last copied to the device
         self.reset(initial_positions, initial_velocities)
 
     @property
@@ -109,7 +110,7 @@ class Simulator:
         return (lambda t, s: u), None
 
     def _host_tensions(self, fn):
-        view = SimpleNamespace(time=self.time, positions=self.positions(), velocities=self.velocities(), step=self.steps)
+        view = _StateView(self)
         try:
             u = fn(self.time, view)
         except Exception as exc:
@@ -128,8 +129,12 @@ class Simulator:
             u = np.zeros(self.robot.num_cables) if tensions is None else self.robot.check_tensions(tensions)
             if self.pull_only:
                 u = np.maximum(u, 0.0)
-            if self.robot.num_cables:
+            # a host-to-device copy waits for the device: skip it while the tensions stay the same
+            if self.robot.num_cables and not np.array_equal(u, self._assigned_u):
                 self.control.tensions.assign(u.astype(self.model.np_dtype))
+                self._assigned_u = u.copy()
+        else:
+            self._assigned_u = None  # the feedback writes the tensions on the device
         s_in, s_out = self._states
         if self.graph:
             self._graph_step(s_in, s_out, feedback)
@@ -247,3 +252,21 @@ class Simulator:
                           tensions=np.stack(us).reshape(len(times), m), surface=rb.mesh.surface_triangles(),
                           fixed_nodes=rb.fixed_nodes, cable_paths=cable_paths,
                           cable_names=[c.name for c in rb.cables], dt=self.dt, info=info)
+
+
+class _StateView:
+    """What a tensions callback sees: time [s], step, and positions [m] / velocities [m/s] (N, 3),
+    read from the device only when the callback asks for them (a read waits for the device)."""
+
+    def __init__(self, sim):
+        self._sim = sim
+        self.time = sim.time
+        self.step = sim.steps
+
+    @functools.cached_property
+    def positions(self):
+        return self._sim.positions()
+
+    @functools.cached_property
+    def velocities(self):
+        return self._sim.velocities()
