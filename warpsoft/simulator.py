@@ -180,7 +180,10 @@ class Simulator:
         `tensions(t, state) -> (m,)` (state has .positions, .velocities, .time),
         or a controller (an object with `feedback_for(simulator)`, run as a
         per-step device kernel). Returns a `Trajectory` sampled every
-        `record_every` steps (the first sample is the initial state).
+        `record_every` steps (the first sample is the initial state). On CUDA each
+        sample reads the state back and so waits for the device: for speed, record
+        every k steps and give constant tensions or a controller rather than a
+        callback (which reads the state whenever it asks for positions or velocities).
         """
         if not (np.isfinite(duration) and duration > 0):
             raise ModelError(f"Simulator.run: duration must be > 0 s; got {duration!r}")
