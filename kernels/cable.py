@@ -92,18 +92,10 @@ def cable_kernels(scalar):
         d = point_position(x, b, point_nodes, point_weights, point_rest) - point_position(
             x, a, point_nodes, point_weights, point_rest)
         ls = wp.length(d)
-        c = seg_cable[s]
         if ls > scalar(0.0):
             t = d / ls
-            for side in range(2):
-                p = a
-                sign = scalar(1.0)
-                if side == 1:
-                    p = b
-                    sign = scalar(-1.0)
-                if point_nodes[p, 0] >= 0:
-                    w = point_weights[p]
-                    for k in range(4):
-                        wp.atomic_add(U, c, point_nodes[p, k], (sign * w[k]) * t)
+            f = U[seg_cable[s]]
+            scatter(f, a, t, point_nodes, point_weights)
+            scatter(f, b, -t, point_nodes, point_weights)
 
     return dict(vec3=vec3, vec4=vec4, cable_forces=cable_forces, actuation_columns=actuation_columns)
