@@ -144,6 +144,7 @@ class ImplicitEuler:
         p = self.preconditioner
         if p is not None and getattr(p, "h", h) == h:
             return
+        self.preconditioner = None  # not refreshed by the rest-shape assembly the new one makes
         self.preconditioner = make_preconditioner(self.preconditioner_name, self, h,
                                                   dense_max_dofs=self.dense_max_dofs,
                                                   storage=self.preconditioner_storage)
@@ -193,11 +194,7 @@ class ImplicitEuler:
         return sp.bsr_matrix((vals, m.columns_np, m.offsets_np), shape=(3 * N, 3 * N))
 
     def _block_jacobi(self, A):
-        m = self.model
-        if getattr(self, "_diag_pos", None) is None:  # the pattern is fixed: find the diagonal blocks once
-            rows = np.repeat(np.arange(m.num_nodes), np.diff(m.offsets_np))
-            self._diag_pos = np.flatnonzero(rows == m.columns_np)
-        inv = np.linalg.inv(A.data[self._diag_pos])
+        inv = np.linalg.inv(A.data[self.model.diagonal_blocks_np])
 
         def apply(x):
             return np.einsum("nij,nj->ni", inv, x.reshape(-1, 3)).ravel()

@@ -96,6 +96,7 @@ class Model:
         self.block_row = wp.array(rows.astype(np.int32), dtype=wp.int32, device=dev)
         self.block_col = wp.array(cols.astype(np.int32), dtype=wp.int32, device=dev)
         self.offsets_np, self.columns_np = offsets, cols
+        self.diagonal_blocks_np = np.flatnonzero(rows == cols)  # position of block (i, i) for each node i
         self.M = self._new_matrix(rows, cols)
         self.M.values.assign(robot.mass_blocks(rows, cols).astype(npd))
         self.A = self._new_matrix(rows, cols)

@@ -50,8 +50,7 @@ class BlockJacobi:
     def __init__(self, solver):
         m = solver.model
         self.model = m
-        rows = np.repeat(np.arange(m.num_nodes), np.diff(m.offsets_np))
-        self.diag = wp.array(np.flatnonzero(rows == m.columns_np).astype(np.int32), dtype=wp.int32, device=m.device)
+        self.diag = wp.array(m.diagonal_blocks_np.astype(np.int32), dtype=wp.int32, device=m.device)
         self.inv = wp.zeros(m.num_nodes, dtype=m.mat33, device=m.device)
         self.kernels = precond_kernels(m.scalar, m.scalar, 1)
         n3 = 3 * m.num_nodes
@@ -96,13 +95,14 @@ class RotatedRestInverse:
             per CG iteration; a preconditioner needs no more) or "float64".
         robots_per_thread: robots of a batch sharing each load of A_0^{-1} in one thread
             (default: all of them up to 8).
+        blocks: (robots, nodes per robot) when the caller has checked the batch already.
     """
 
     name = "rotated-rest-inverse"
 
-    def __init__(self, solver, h, *, storage="float32", robots_per_thread=None):
+    def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None):
         m = self.model = solver.model
-        blocks = _robot_blocks(m)
+        blocks = _robot_blocks(m) if blocks is None else blocks
         if blocks is None:
             raise ModelError("the rotated-rest-inverse preconditioner needs every robot of a batch to have the same "
                              "mesh and fixed nodes; use preconditioner='block-jacobi' for mixed batches")
@@ -135,7 +135,6 @@ class RotatedRestInverse:
         self.weights = wp.array((vol / vol.mean()).astype(m.np_dtype), dtype=m.scalar, device=dev)
         n3 = 3 * N
         self.operator = wla.LinearOperator((n3, n3), m.mat33, dev, self._matvec)
-        self.nbytes = self.P.capacity
 
     @staticmethod
     def dense_inverse(A):
@@ -183,14 +182,11 @@ def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float
     DOFs and a batch shares one mesh, block Jacobi otherwise."""
     if name not in PRECONDITIONERS:
         raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {name!r}")
-    m = solver.model
-    if name == "auto":
-        blocks = _robot_blocks(m)
-        if blocks is None or 3 * blocks[1] > dense_max_dofs:
-            log.info("warp-cg: block-Jacobi preconditioner (%s)",
-                     "mixed batch" if blocks is None else f"{3 * blocks[1]} DOFs per robot > {dense_max_dofs}")
-            return BlockJacobi(solver)
-        name = "rotated-rest-inverse"
     if name == "block-jacobi":
         return BlockJacobi(solver)
-    return RotatedRestInverse(solver, h, storage=storage)
+    blocks = _robot_blocks(solver.model)
+    if name == "auto" and (blocks is None or 3 * blocks[1] > dense_max_dofs):
+        log.info("warp-cg: block-Jacobi preconditioner (%s)",
+                 "mixed batch" if blocks is None else f"{3 * blocks[1]} DOFs per robot > {dense_max_dofs}")
+        return BlockJacobi(solver)
+    return RotatedRestInverse(solver, h, storage=storage, blocks=blocks)
