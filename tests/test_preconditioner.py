@@ -152,11 +152,7 @@ def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, g
                        ("device", dict(device=device, linear_solver="warp-cg", tol=1e-12, graph=graph))):
         sim = ws.Simulator(robot, dt=0.01, initial_positions=q_start, **opts)
         fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0)
-        if name == "device":
-            sim.solver.prepare(sim.dt)
-            # every step of the run goes through the device-side path (graph or not)
-            orig = fb.implicit_solve
-            fb.implicit_solve = lambda solver, h, device_side=False: orig(solver, h, device_side=True)
+        # with warp-cg every step's Woodbury solve is device work, captured or not
         runs[name] = sim.run(0.2, tensions=fb)
         assert (len(sim._graphs) == 2) is (graph and name == "device")
     ref, got = runs["lu"], runs["device"]

@@ -105,9 +105,10 @@ class StateFeedback:
             self._u_applied_device = False
 
     def implicit_solve(self, solver, h, device_side=False):
-        """Solve (A - U G) dv = rhs by Woodbury (m extra solves of A). `device_side`: on the
-        simulation's device with warp-cg, without a host synchronisation (capturable)."""
-        if device_side:
+        """Solve (A - U G) dv = rhs by Woodbury (m extra solves of A). With warp-cg (and always
+        when `device_side`) the solve is device work without a host synchronisation
+        (capturable); the scipy solvers solve on the host."""
+        if device_side or solver.linear_solver == "warp-cg":
             return self._implicit_solve_device(solver, h)
         self._u_applied_device = False
         model = self.model
@@ -118,20 +119,12 @@ class StateFeedback:
         G = self.Gv + h * self.Gd
         G[sat] = 0.0
         rhs = solver.rhs.numpy().ravel().astype(np.float64)
-        if model.device.is_cpu:
-            if solver.linear_solver == "scipy-lagged-lu":
-                solver._factor(solver._scipy_matrix())  # m + 1 right-hand sides: one fresh factorisation
-                xs = list(solver._lu.solve(np.column_stack([rhs, U])).T)
-                its = 0
-            else:
-                xs, its = solver.solve([rhs] + list(U.T))
+        if solver.linear_solver == "scipy-lagged-lu":
+            solver._factor(solver._scipy_matrix())  # m + 1 right-hand sides: one fresh factorisation
+            xs = list(solver._lu.solve(np.column_stack([rhs, U])).T)
+            its = 0
         else:
-            xs, its = [], 0
-            for b in [rhs] + list(U.T):
-                solver.rhs.assign(b.reshape(-1, 3).astype(model.np_dtype))
-                solver.dv.zero_()
-                its += solver.solve()
-                xs.append(solver.dv.numpy().ravel().astype(np.float64))
+            xs, its = solver.solve([rhs] + list(U.T))
         x0 = xs[0]
         Y = np.column_stack(xs[1:]) if self.m else np.zeros((x0.size, 0))
         cap = np.eye(self.m) - G @ Y
