@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from warpsoft.linear_model import LinearModel
+from chain_systems import make_chain
 from warpsoft.reduction import (Projection, ReducedModel, ReductionError, Snapshots, modal, pod, sobt)
 
 HAS_PYMOR = importlib.util.find_spec("pymor") is not None
@@ -19,44 +19,10 @@ pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 # ----------------------------------------------------------------------------- synthetic model
 def chain(N=12, lumped=False, m=2, seed=0, fixed_first=True):
-    """3-D mass-spring chain (SI units): springs i-(i+1) and i-(i+2) with axial and
-    transverse stiffness on a curved line (couples the axes), consistent or lumped
-    bar masses, Rayleigh damping D = 6 M + 2e-4 K, m cables pulling the distal half,
-    output = the tip displacement. Node 0 is clamped, the tip's y is fixed."""
-    rng = np.random.default_rng(seed)
-    s = np.linspace(0.0, 0.2, N)
-    X = np.stack([s, 0.02 * np.sin(8 * s), 0.2 * s**2], axis=1)
-    nd = 3 * N
-    K = np.zeros((nd, nd))
-    M = np.zeros((nd, nd))
-    for gap, ka, kt in ((1, 400.0, 40.0), (2, 60.0, 15.0)):
-        for i in range(N - gap):
-            j = i + gap
-            e = (X[j] - X[i]) / np.linalg.norm(X[j] - X[i])
-            ke = (ka * np.outer(e, e) + kt * (np.eye(3) - np.outer(e, e))) * (1.0 + 0.2 * rng.random())
-            idx = np.r_[3 * i:3 * i + 3, 3 * j:3 * j + 3]
-            K[np.ix_(idx, idx)] += np.block([[ke, -ke], [-ke, ke]])
-            if gap == 1:
-                rho = 0.02 * (1.0 + 0.3 * rng.random())
-                M[np.ix_(idx, idx)] += rho / 6 * np.block([[2 * np.eye(3), np.eye(3)], [np.eye(3), 2 * np.eye(3)]])
-    if lumped:
-        M = np.diag(M.sum(axis=1))
-    fixed = ([0, 1, 2] if fixed_first else []) + [3 * (N - 1) + 1]
-    free = np.setdiff1d(np.arange(nd), fixed)
-    Kf, Mf = K[np.ix_(free, free)], M[np.ix_(free, free)]
-    # fixed_first=False leaves only the tip's y fixed: K is singular (rigid-body modes)
-    D = 6.0 * Mf + 2e-4 * Kf
-    pos = {g: k for k, g in enumerate(free)}
-    H = np.zeros((m, free.size))
-    for c in range(m):
-        direction = np.array([-1.0, 0.4 * (-1) ** c, 0.3 * c])
-        direction /= np.linalg.norm(direction)
-        for node in range(N // 2 + c, N, 2):
-            for ax in range(3):
-                if 3 * node + ax in pos:
-                    H[c, pos[3 * node + ax]] += direction[ax] * node / N
-    return LinearModel(sp.csr_matrix(Mf), sp.csr_matrix(Kf), sp.csr_matrix(D), sp.csr_matrix(H), free,
-                       X.reshape(-1), np.zeros(m), output_nodes=[N - 1])
+    """The mass-spring chain of chain_systems with the tip as output. Node 0 is clamped (unless
+    fixed_first=False, which leaves only the tip's y fixed: K is singular, rigid-body modes)."""
+    fixed = (((0, 0), (0, 1), (0, 2)) if fixed_first else ()) + (("last", 1),)
+    return make_chain(N, lumped, m, seed, fixed=fixed)[0]
 
 
 T_END, STEPS = 1.0, 500
