@@ -64,8 +64,9 @@ def cg_iteration_bytes(solver):
 
 
 def measure(sim, u, steps):
-    """Two warm-up steps (kernel compilation, the preconditioner, the graph capture), then the
-    median over `steps` timed steps: (ms/step, CG iterations/step)."""
+    """Three warm-up steps (kernel compilation and the preconditioner; with a graph, the uncaptured
+    first step and the captures of both state-swap directions), then the median over `steps`
+    timed steps: (ms/step, CG iterations/step)."""
     for _ in range(3):
         sim.step(u)
     wp.synchronize_device(sim.device)
