@@ -72,7 +72,6 @@ def collect_snapshots(robot, lin=None, *, excitations=None, amplitude=0.1, bound
     excitations = default_excitations(m, amplitude) if excitations is None else list(excitations)
     lo, hi = bounds
     q0 = lin.q0.reshape(-1, 3)
-    free = lin.free_dofs
     sim = Simulator(robot, dt=dt, device=device, **simulator_options)
     V, D, T, L = [], [], [], []
     bar = None
@@ -87,8 +86,8 @@ def collect_snapshots(robot, lin=None, *, excitations=None, amplitude=0.1, bound
             return np.clip(lin.u0 + np.asarray(ex.offset(t)), lo, hi)
 
         tr = sim.run(ex.duration, tensions=tensions, record_every=every)
-        V.append(tr.velocities.reshape(len(tr.times), -1)[:, free].T)
-        D.append((tr.positions - q0[None]).reshape(len(tr.times), -1)[:, free].T)
+        V.append(lin.to_free(tr.velocities))
+        D.append(lin.to_free(tr.positions, subtract_q0=True))
         T.append(tr.times)
         L += [ex.label] * len(tr.times)
         if bar is not None:
