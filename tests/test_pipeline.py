@@ -109,3 +109,23 @@ def test_reduced_tip_response_converges_with_r(coarse):
     # magnitude from r = 1, not necessarily monotonically beyond (measured 0.98, 0.049, 0.057)
     assert max(errs[1], errs[2]) < 0.1 * errs[0], errs
     assert errs[2] < 0.1, errs
+
+
+def test_cli_linearize_passes_the_scenes_own_options_through(tmp_path):
+    """`warpsoft linearize scene -o model.npz --out dir`: --out is the scene's option, not an
+    abbreviation of linearize's --output."""
+    from warpsoft import cli
+
+    scene = tmp_path / "scene.py"
+    scene.write_text(
+        "import argparse\nimport numpy as np\nimport warpsoft as ws\nSEEN = []\n"
+        "def parser():\n    p = argparse.ArgumentParser()\n    p.add_argument('--out')\n    return p\n"
+        "def build_robot(args):\n    SEEN.append(args.out)\n"
+        "    mesh = ws.meshes.beam(size=(0.05, 0.01, 0.01), cells=(4, 1, 1))\n"
+        "    r = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0))\n"
+        "    r.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))\n"
+        "    r.add_cable([[0.01, 0.008, 0.005], [0.05, 0.008, 0.005]])\n    return r\n")
+    out = tmp_path / "model.npz"
+    cli.main(["linearize", str(scene), "-o", str(out), "--out", str(tmp_path / "scene_out")])
+    assert out.exists() and not (tmp_path / "scene_out").exists()
+    assert ws.LinearModel.load(out).m == 1
