@@ -11,7 +11,7 @@ solver), so robot k of a batch follows the trajectory it follows alone.
 
 Per-robot initial states go in `Simulator(initial_positions=layout.join(...))`,
 per-robot tensions are the concatenation of the robots' tensions, and
-`layout.split(trajectory)` returns one Trajectory per robot.
+`layout.split(trajectory, robots)` returns one Trajectory per robot.
 """
 from __future__ import annotations
 
@@ -85,7 +85,8 @@ def batch(robots) -> tuple[SoftRobot, BatchLayout]:
     nodes = np.concatenate([r.mesh.nodes for r in robots])
     tets = np.concatenate([r.mesh.tets + node_off[k] for k, r in enumerate(robots)])
     E, nu, rho = (np.concatenate([r.material.per_element(r.mesh.num_tets)[i] for r in robots]) for i in range(3))
-    joined = SoftRobot(TetMesh(nodes, tets), Material(young=E, poisson=nu, density=rho),
+    # each robot's mesh is valid already and the join is disjoint: no second validation
+    joined = SoftRobot(TetMesh(nodes, tets, validate=False), Material(young=E, poisson=nu, density=rho),
                        rayleigh_mass=r0.rayleigh_mass, rayleigh_stiffness=r0.rayleigh_stiffness,
                        gravity=tuple(r0.gravity), mass=r0.mass_kind, polar_iterations=r0.polar_iterations)
     joined.fixed_mask = np.concatenate([r.fixed_mask for r in robots])
