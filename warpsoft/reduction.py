@@ -671,7 +671,8 @@ def _choose_rank(s, total, r, tol, r_max, rank, name, block):
 def _pod_block(S, r, tol, r_max, M, name, block, method, n_values):
     """POD basis of one block: (V (n, r), singular values, total energy)."""
     n, s = S.shape
-    total = float(np.einsum("ij,ij->", S, S) if M is None else np.einsum("ij,ij->", S, M @ S))
+    MS = S if M is None else np.asarray(M @ S)  # the weighted snapshots, for the energy and the Gram matrix
+    total = float(np.einsum("ij,ij->", S, MS))
     if total == 0.0:
         raise ReductionError(f"the {block} snapshots are all zero: nothing to build a basis from")
     diag = None
@@ -705,7 +706,7 @@ def _pod_block(S, r, tol, r_max, M, name, block, method, n_values):
             V = sla.solve_triangular(L.T, V, lower=False)
     elif method == "gram":
         # method of snapshots: G = S^T M S (s x s), top eigenpairs (lam, y) -> basis S y / sqrt(lam)
-        G = S.T @ (S if M is None else np.asarray(M @ S))
+        G = S.T @ MS
         G = 0.5 * (G + G.T)
         if n_values is None:
             lam, Y = sla.eigh(G, driver="evd")  # all s eigenpairs (divide and conquer: fast, predictable)
