@@ -68,14 +68,14 @@ def parser():
 def build_robot(args) -> ws.SoftRobot:
     """The trunk: generated (default) or loaded from --mesh; SoftRobots' material and solver facts."""
     if args.mesh:
-        mesh = ws.TetMesh.load(args.mesh, scale=1.0)
         scale = args.scale
-        if scale is None:
-            scale = 1e-3 if np.ptp(mesh.nodes, axis=0).max() > 5.0 else 1.0
+        mesh = ws.TetMesh.load(args.mesh, scale=1.0 if scale is None else scale)
+        if scale is None:  # guess the unit from the extent; reload only when it is not metres
+            extent = np.ptp(mesh.nodes, axis=0).max()
+            scale = 1e-3 if extent > 5.0 else 1.0
             if scale != 1.0:
-                print(f"# {args.mesh}: extent {np.ptp(mesh.nodes, axis=0).max():.4g} units, taken as millimetres "
-                      "(pass --scale to override)")
-        mesh = ws.TetMesh.load(args.mesh, scale=scale)
+                print(f"# {args.mesh}: extent {extent:.4g} units, taken as millimetres (pass --scale to override)")
+                mesh = ws.TetMesh.load(args.mesh, scale=scale)
     else:
         scale = 1.0
         mesh = ws.meshes.trunk(resolution=QUICK_RESOLUTION) if args.quick else ws.meshes.trunk(preset=args.preset)
