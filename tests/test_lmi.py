@@ -423,3 +423,23 @@ def test_design_beyond_open_loop_rate_sparse_certificate():
     rate = dense_rate(lin, eps, ctrl.L, proj.W)
     assert not lmi.check_extended(lin, proj.W, ctrl.L, eps, rate * 1.0005, 0.0, dense_max=0).ok
     assert lmi.check_extended(lin, proj.W, ctrl.L, eps, rate * 0.9995, 0.0, dense_max=0).ok
+
+
+@pytest.mark.parametrize("lift", [None, True, False])
+def test_pd_minus_feedback_without_feedback_decides_a0_itself(lift):
+    """With L = 0 the test is the definiteness of A0 alone, whatever the lift: an A0 with one
+    negative direction that G G^T (the lift) would cover is still not positive definite."""
+    from warpsoft.lmi import pd_minus_feedback
+
+    n = 30
+    d = np.linspace(1.0, 3.0, n)
+    d[7] = -0.5
+    A0 = sp.diags(d).tocsc()
+    G = sp.csc_matrix(np.eye(n)[:, [7]] * 2.0)  # G G^T adds 4 on the negative direction
+    F = np.eye(n)[:, :2]
+    L = np.zeros((1, 2))
+    ok, _ = pd_minus_feedback(A0, G, F, L, lift=lift)
+    assert not ok
+    d[7] = 0.5
+    ok, _ = pd_minus_feedback(sp.diags(d).tocsc(), G, F, L, lift=lift)
+    assert ok

@@ -371,7 +371,8 @@ def pd_minus_feedback(A0, G, F, L, shift_rel=1e-9, lift=None, **kw):
     G = np.asarray(G.toarray() if sp.issparse(G) else G, float)
     if lift is None:
         cnt = np.diff(Gs.indptr).astype(float)
-        lift = bool(np.any(L)) and float(np.sum(cnt ** 2)) <= max(4.0 * A0.nnz, 2e5)
+        lift = float(np.sum(cnt ** 2)) <= max(4.0 * A0.nnz, 2e5)
+    lift = bool(lift) and bool(np.any(L))  # the lift is taken back through U C U^T: only with a feedback term
     beta = np.zeros(m)
     if lift:
         s0 = _unit_scale(A0)
