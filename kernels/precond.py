@@ -9,7 +9,8 @@ A(q) ~ R A_0 R^T, R = blockdiag(R_i), and the preconditioner applies
 
 with A_0^{-1} the dense inverse of the rest-shape matrix, computed once on the host and
 shared by the robots of a batch that have the same mesh (kernels one thread per node, per
-tetrahedron, or per (column chunk, robot group, DOF) for the dense product).
+tetrahedron, or per (column chunk, robot group, DOF) for the dense product; for large batches
+the product is a tiled matrix-matrix product over the robots' right-hand sides instead).
 """
 
 import functools
@@ -92,8 +93,59 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
             if b < num_robots:
                 wp.atomic_add(out, b * n + i, acc[k])
 
+    @wp.kernel
+    def rotate_transpose_columns(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), nodes_per_robot: int,
+                                 num_robots: int, out: wp.array2d(dtype=scalar)):
+        # one thread per (node a, robot b), robots fastest so that the stores are contiguous:
+        # out[3 a + c, b] = (R_p^T x_p)[c], p = b n + a (the right-hand sides of the dense product
+        # as the columns of an n x B matrix)
+        t = wp.tid()
+        a = t // num_robots
+        b = t - a * num_robots
+        p = b * nodes_per_robot + a
+        y = wp.transpose(R[p]) * x[p]
+        for c in range(3):
+            out[3 * a + c, b] = y[c]
+
+    @wp.kernel
+    def rotate_axpby_columns(R: wp.array(dtype=mat33), Z: wp.array2d(dtype=scalar), nodes_per_robot: int,
+                             y: wp.array(dtype=vec3), alpha: scalar, beta: scalar, z: wp.array(dtype=vec3)):
+        # one thread per node p = b n + a of the batch: z_p = alpha R_p Z[3a:3a+3, b] + beta y_p
+        p = wp.tid()
+        b = p // nodes_per_robot
+        a = p - b * nodes_per_robot
+        rx = alpha * (R[p] * vec3(Z[3 * a, b], Z[3 * a + 1, b], Z[3 * a + 2, b]))
+        if beta == scalar(0.0):
+            z[p] = rx
+        else:
+            z[p] = rx + beta * y[p]
+
     return dict(vecRB=vecRB, accumulate_rotations=accumulate_rotations, nodal_rotations=nodal_rotations,
-                rotate_transpose=rotate_transpose, rotate_axpby=rotate_axpby, dense_apply=dense_apply)
+                rotate_transpose=rotate_transpose, rotate_axpby=rotate_axpby, dense_apply=dense_apply,
+                rotate_transpose_columns=rotate_transpose_columns, rotate_axpby_columns=rotate_axpby_columns)
+
+
+@functools.lru_cache(maxsize=None)
+def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k):
+    """C = A B for dense row-major A (M x K) and B (K x N) of type `scalar`, one thread block per
+    (tile_m x tile_n) tile of C, launched with wp.launch_tiled over (ceil(M/tile_m),
+    ceil(N/tile_n)). Tiles that stick out of the arrays load zeros and store nothing, so no
+    size need be a multiple of a tile. The batched preconditioner product P [x_1 ... x_B]: one
+    load of a tile of P serves tile_n robots from shared memory."""
+    TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
+
+    @wp.kernel
+    def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
+                  C: wp.array2d(dtype=scalar)):
+        i, j = wp.tid()
+        acc = wp.tile_zeros(shape=(TM, TN), dtype=scalar)
+        for k in range(k_tiles):
+            a = wp.tile_load(A, shape=(TM, TK), offset=(i * TM, k * TK))
+            b = wp.tile_load(B, shape=(TK, TN), offset=(k * TK, j * TN))
+            wp.tile_matmul(a, b, acc)
+        wp.tile_store(C, acc, offset=(i * TM, j * TN))
+
+    return tile_gemm
 
 
 @wp.kernel

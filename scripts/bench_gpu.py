@@ -14,7 +14,9 @@ graph or launched from Python with CG's host check every 10 iterations.
 Part 2, batches: B copies of the 709- and 1577-node trunks (tensions uniform in [0, 0.1] N per
 cable) as one block-diagonal system (warpsoft.batch) with the default solver (on CUDA: warp-cg with
 the shared rotated rest inverse, CUDA graph; on the CPU CG on a lagged sparse LU): robot-steps
-per second for each B.
+per second for each B. On CUDA the rotated rest inverse's dense product is compared in both
+forms: "gemv" (one load of the float32 inverse per 8 robots) and "gemm" (a tiled matrix-matrix
+product over the robots, the inverse stored in the state's type).
 
     python scripts/bench_gpu.py --device cuda:0 [--dtypes float32 float64] [--steps 20] [--sizes ...]
         [--batches 1 16 256 1024] [--json out.json]
@@ -103,6 +105,8 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 16])
     ap.add_argument("--batch-meshes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
+    ap.add_argument("--products", nargs="*", default=["gemv", "gemm"], choices=["gemv", "gemm"],
+                    help="the batches' dense preconditioner products compared on CUDA")
     ap.add_argument("--json", default=None, help="write every row here too")
     a = ap.parse_args(argv)
     dev = wp.get_device(a.device)
@@ -133,9 +137,9 @@ def main(argv=None):
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
                 del sim
-    print("\n| trunk | dtype | B | nodes in batch | preconditioner | ms/step | robot-steps/s | CG it/step "
+    print("\n| trunk | dtype | B | nodes in batch | preconditioner | product | ms/step | robot-steps/s | CG it/step "
           "| ms per CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.batch_meshes:
         robot = robot_for(key)
         q_eq = robot.equilibrium().positions  # every robot starts at its equilibrium
@@ -144,20 +148,28 @@ def main(argv=None):
             rng = np.random.default_rng(B)
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
-                opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs)
-                sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
-                                   initial_positions=layout.join([q_eq] * B), **opts)
-                ms, its = measure(sim, u, a.steps)
-                floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
-                pre = sim.solver.preconditioner.name if sim.solver.preconditioner else sim.solver.linear_solver
-                row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes, preconditioner=pre,
-                           graph=sim.graph, ms_per_step=ms, robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its,
-                           ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
-                rows.append(row)
-                print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {pre} | {ms:.3f} | {1e3 * B / ms:.0f} | "
-                      f"{its:.1f} | {'-' if not its else f'{ms / its:.4f}'} | "
-                      f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
-                del sim
+                # gemm: the stored inverse in the state's type (the tiled product needs one type)
+                products = [(None, None)] if dev.is_cpu else [
+                    (p, "float32" if p == "gemv" else dtype) for p in a.products]
+                for product, storage in products:
+                    opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs,
+                                                      preconditioner_product=product, preconditioner_storage=storage)
+                    sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
+                                       initial_positions=layout.join([q_eq] * B), **opts)
+                    ms, its = measure(sim, u, a.steps)
+                    floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
+                    P = sim.solver.preconditioner
+                    pre = P.name if P else sim.solver.linear_solver
+                    product = getattr(P, "product", "-")
+                    row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes, preconditioner=pre,
+                               product=product, storage=storage, graph=sim.graph, ms_per_step=ms,
+                               robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its,
+                               ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
+                    rows.append(row)
+                    print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {pre} | {product} | {ms:.3f} | "
+                          f"{1e3 * B / ms:.0f} | {its:.1f} | {'-' if not its else f'{ms / its:.4f}'} | "
+                          f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
+                    del sim
     if a.json:
         with open(a.json, "w") as f:
             json.dump(dict(date=time.strftime("%Y-%m-%d"), device=dev.name, warp=wp.__version__, tol=a.tol,

@@ -10,6 +10,7 @@ import warp as wp
 
 import warpsoft as ws
 from warpsoft.batch import batch
+from warpsoft.errors import ModelError
 from warpsoft.preconditioner import BlockJacobi, RotatedRestInverse, make_preconditioner
 
 
@@ -178,16 +179,19 @@ def test_graph_replay_matches_uncaptured_steps(device):
     assert runs[True].info["linear_iterations"] > 0
 
 
-@pytest.mark.parametrize("device_side", [False, True])
-def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, device_side):
+@pytest.mark.parametrize("device_side,product", [(False, "gemv"), (True, "gemv"), (True, "gemm")])
+def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, device_side, product):
     youngs, tensions = [2e5, 3e5, 6e5, 4e5, 5e5], [[0.1], [0.05], [0.2], [0.0], [0.15]]
     alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.15, tensions=u)
              for E, u in zip(youngs, tensions)]
     joined, layout = batch([beam(E) for E in youngs])
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12,
+                       preconditioner_product=product,
+                       preconditioner_storage="float64" if product == "gemm" else "float32")
     sim.solver.prepare(sim.dt)
     P = sim.solver.preconditioner
     assert isinstance(P, RotatedRestInverse) and P.num_robots == 5 and P.P.shape == (3 * beam().num_nodes,) * 2
+    assert P.product == product
     if device_side:
         sim.control.tensions.assign(layout.join(tensions).astype(sim.model.np_dtype))
         for _ in range(15):
@@ -218,14 +222,17 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
     assert isinstance(sim.solver.preconditioner, BlockJacobi)
 
 
-@pytest.mark.parametrize("robots_per_thread", [None, 2])
-def test_batched_dense_product_matches_numpy(device, robots_per_thread):
+@pytest.mark.parametrize("robots_per_thread,product", [(None, "gemv"), (2, "gemv"), (None, "gemm")])
+def test_batched_dense_product_matches_numpy(device, robots_per_thread, product):
     """z_b = R_b A_0^{-1} R_b^T r_b for every robot b of a batch, whatever the grouping of robots
-    per thread (2 per thread leaves a padded group of one)."""
+    per thread (2 per thread leaves a padded group of one) or the tiles of the gemm product
+    (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
     sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-10)
     s, m = sim.solver, sim.model
-    P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage="float64", robots_per_thread=robots_per_thread)
+    P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage="float64", robots_per_thread=robots_per_thread,
+                                              product=product, tile=(8, 2, 4))
+    assert P.product == product
     sim.run(0.05, tensions=[0.2, 0.1, 0.0, 0.3, 0.05])  # bent: the nodal rotations are not the identity
     R = P.R.numpy()
     assert np.abs(R - np.eye(3)).max() > 1e-3
@@ -241,3 +248,13 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread):
         rt = np.einsum("nji,nj->ni", R[sl], r[sl]).ravel()
         ref = 2.0 * np.einsum("nij,nj->ni", R[sl], (A0inv @ rt).reshape(n, 3)) + 0.5 * y[sl]
         np.testing.assert_allclose(z.numpy()[sl], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+
+
+def test_gemm_product_needs_equal_types_and_auto_picks_it_for_large_batches():
+    joined, _ = batch([beam() for _ in range(3)])
+    sim = ws.Simulator(joined, dt=0.01, linear_solver="warp-cg")
+    with pytest.raises(ModelError, match="storage='float64'"):
+        RotatedRestInverse(sim.solver, sim.dt, storage="float32", product="gemm")
+    assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=3).product == "gemm"
+    assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=4).product == "gemv"
+    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=1).product == "gemv"

@@ -76,11 +76,14 @@ class ImplicitEuler:
             block Jacobi above).
         preconditioner_storage: "float32" (default) or "float64" storage of the dense inverse.
         dense_max_dofs: the largest robot (in DOFs) "auto" gives the dense preconditioner.
+        preconditioner_product: the dense preconditioner's product, "auto", "gemv" or "gemm"
+            (a tiled matrix-matrix product over the robots of a batch; see
+            warpsoft.preconditioner.RotatedRestInverse).
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
-                 dense_max_dofs=12000):
+                 dense_max_dofs=12000, preconditioner_product="auto"):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -111,6 +114,7 @@ class ImplicitEuler:
         self.preconditioner_name = preconditioner
         self.preconditioner_storage = preconditioner_storage
         self.dense_max_dofs = int(dense_max_dofs)
+        self.preconditioner_product = preconditioner_product
         self.preconditioner = None  # built by prepare(h) for warp-cg
         self._cg = {}  # check_every -> warp.optim.linear.CG functor
         self.consistent_mass = bool(np.any(m.M.values.numpy().reshape(-1, 9)[m.block_row.numpy() != m.block_col.numpy()]))
@@ -147,7 +151,8 @@ class ImplicitEuler:
         self.preconditioner = None  # not refreshed by the rest-shape assembly the new one makes
         self.preconditioner = make_preconditioner(self.preconditioner_name, self, h,
                                                   dense_max_dofs=self.dense_max_dofs,
-                                                  storage=self.preconditioner_storage)
+                                                  storage=self.preconditioner_storage,
+                                                  product=self.preconditioner_product)
         self._cg = {}
 
     # ---------------------------------------------------------------- pieces

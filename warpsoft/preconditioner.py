@@ -33,7 +33,7 @@ import scipy.linalg as sla
 import warp as wp
 import warp.optim.linear as wla
 
-from kernels.precond import invert_diagonal_blocks, precond_kernels
+from kernels.precond import invert_diagonal_blocks, precond_kernels, tile_gemm_kernel
 
 from .errors import ModelError
 
@@ -96,11 +96,19 @@ class RotatedRestInverse:
         robots_per_thread: robots of a batch sharing each load of A_0^{-1} in one thread
             (default: all of them up to 8).
         blocks: (robots, nodes per robot) when the caller has checked the batch already.
+        product: how the dense product runs: "gemv" (a thread per column chunk, robot group
+            and DOF; one load of A_0^{-1} serves `robots_per_thread` robots), "gemm" (a tiled
+            matrix-matrix product P [x_1 ... x_B], one load of a tile serving `tile[1]` robots
+            from shared memory; needs the state and storage types equal), or "auto" (gemm for
+            batches of at least `gemm_min_robots` robots where the types allow it).
+        tile: (rows, robots, inner) of one thread block's tile in the gemm product.
+        gemm_min_robots: the smallest batch "auto" gives the gemm product.
     """
 
     name = "rotated-rest-inverse"
 
-    def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None):
+    def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
+                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128):
         m = self.model = solver.model
         blocks = _robot_blocks(m) if blocks is None else blocks
         if blocks is None:
@@ -111,6 +119,15 @@ class RotatedRestInverse:
         if storage not in ("float32", "float64"):
             raise ModelError(f"preconditioner storage must be 'float32' or 'float64'; got {storage!r}")
         pscalar = wp.float32 if storage == "float32" else wp.float64
+        if product not in ("auto", "gemv", "gemm"):
+            raise ModelError(f"dense product must be 'auto', 'gemv' or 'gemm'; got {product!r}")
+        same_type = pscalar == m.scalar
+        if product == "gemm" and not same_type:
+            raise ModelError(f"the gemm product needs the stored inverse in the state's type ({m.dtype}); "
+                             f"got storage={storage!r}: pass storage={m.dtype!r} or product='gemv'")
+        if product == "auto":
+            product = "gemm" if same_type and self.num_robots >= int(gemm_min_robots) else "gemv"
+        self.product = product
         self.h = float(h)
         self.storage = storage
         RB = min(self.num_robots, 8) if robots_per_thread is None else int(robots_per_thread)
@@ -125,10 +142,18 @@ class RotatedRestInverse:
         self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
         self.R = wp.zeros(N, dtype=m.mat33, device=dev)
         self.R.assign(np.tile(np.eye(3), (N, 1, 1)).astype(m.np_dtype))
-        # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
-        self.t1 = wp.zeros(n * self.groups, dtype=self.kernels["vecRB"], device=dev)
-        self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)
-        self.t2_flat = self.t2.view(m.scalar).flatten()
+        if product == "gemm":
+            # R^T r of robot b as column b of an n x B matrix, and the product's n x B result
+            self.tile = tuple(int(t) for t in tile)
+            self.block_dim = int(block_dim)
+            self.gemm = tile_gemm_kernel(m.scalar, *self.tile)
+            self.X = wp.zeros((n, self.num_robots), dtype=m.scalar, device=dev)
+            self.Z = wp.zeros((n, self.num_robots), dtype=m.scalar, device=dev)
+        else:
+            # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
+            self.t1 = wp.zeros(n * self.groups, dtype=self.kernels["vecRB"], device=dev)
+            self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)
+            self.t2_flat = self.t2.view(m.scalar).flatten()
         self.rot = solver.rot
         # volume weights of order one (raw volumes ~1e-9 m^3 underflow the polar factor's tests in float32)
         vol = m.vol.numpy().astype(np.float64)
@@ -166,6 +191,15 @@ class RotatedRestInverse:
     def _matvec(self, x, y, z, alpha, beta):
         m, k = self.model, self.kernels
         n = 3 * self.robot_nodes
+        if self.product == "gemm":
+            B, (tm, tn, tk) = self.num_robots, self.tile
+            wp.launch(k["rotate_transpose_columns"], m.num_nodes, device=m.device,
+                      inputs=[self.R, x, self.robot_nodes, B, self.X])
+            wp.launch_tiled(self.gemm, dim=[-(-n // tm), -(-B // tn)], block_dim=self.block_dim, device=m.device,
+                            inputs=[self.P, self.X, -(-n // tk), self.Z])
+            wp.launch(k["rotate_axpby_columns"], m.num_nodes, device=m.device,
+                      inputs=[self.R, self.Z, self.robot_nodes, y, m.scalar(alpha), m.scalar(beta), z])
+            return
         wp.launch(k["rotate_transpose"], m.num_nodes, device=m.device,
                   inputs=[self.R, x, self.robot_nodes, self.groups, self.t1])
         self.t2.zero_()
@@ -175,11 +209,12 @@ class RotatedRestInverse:
                   inputs=[self.R, self.t2, y, m.scalar(alpha), m.scalar(beta), z])
 
 
-def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float32"):
+def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float32", product="auto"):
     """The preconditioner `name` (one of PRECONDITIONERS) for `solver` at step h [s].
 
     "auto" takes the rotated rest inverse where every robot has at most `dense_max_dofs`
-    DOFs and a batch shares one mesh, block Jacobi otherwise."""
+    DOFs and a batch shares one mesh, block Jacobi otherwise. `product`: the rotated rest
+    inverse's dense product (RotatedRestInverse)."""
     if name not in PRECONDITIONERS:
         raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {name!r}")
     if name == "block-jacobi":
@@ -189,4 +224,4 @@ def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float
         log.info("warp-cg: block-Jacobi preconditioner (%s)",
                  "mixed batch" if blocks is None else f"{3 * blocks[1]} DOFs per robot > {dense_max_dofs}")
         return BlockJacobi(solver)
-    return RotatedRestInverse(solver, h, storage=storage, blocks=blocks)
+    return RotatedRestInverse(solver, h, storage=storage, blocks=blocks, product=product)
