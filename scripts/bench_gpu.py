@@ -151,11 +151,16 @@ def main(argv=None):
                 # gemm: the stored inverse in the state's type (the tiled product needs one type)
                 products = [(None, None)] if dev.is_cpu else [
                     (p, "float32" if p == "gemv" else dtype) for p in a.products]
+                opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs)
+                sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
+                                   initial_positions=layout.join([q_eq] * B), **opts)
                 for product, storage in products:
-                    opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs,
-                                                      preconditioner_product=product, preconditioner_storage=storage)
-                    sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
-                                       initial_positions=layout.join([q_eq] * B), **opts)
+                    if product is not None:
+                        # the same simulator with another product: a new preconditioner, new captures
+                        sim.solver.preconditioner_product, sim.solver.preconditioner_storage = product, storage
+                        sim.solver.preconditioner = None
+                        sim._graphs.clear()
+                        sim.reset(positions=layout.join([q_eq] * B))
                     ms, its = measure(sim, u, a.steps)
                     floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                     P = sim.solver.preconditioner
@@ -169,7 +174,7 @@ def main(argv=None):
                     print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {pre} | {product} | {ms:.3f} | "
                           f"{1e3 * B / ms:.0f} | {its:.1f} | {'-' if not its else f'{ms / its:.4f}'} | "
                           f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
-                    del sim
+                del sim
     if a.json:
         with open(a.json, "w") as f:
             json.dump(dict(date=time.strftime("%Y-%m-%d"), device=dev.name, warp=wp.__version__, tol=a.tol,

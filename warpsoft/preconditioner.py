@@ -30,6 +30,7 @@ import logging
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 import warp as wp
 import warp.optim.linear as wla
 
@@ -179,7 +180,12 @@ class RotatedRestInverse:
         zero_v = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
         tens = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=m.device)
         solver.assemble(m.X, zero_v, m.X, tens, self.h, first=True)
-        return solver._scipy_matrix().tocsr()[:n, :n].toarray()
+        # only the first robot's block rows travel to the host (a batch is block-diagonal)
+        rows = self.robot_nodes
+        k = int(m.offsets_np[rows])
+        vals = m.A.values[:k].numpy().reshape(-1, 3, 3).astype(np.float64)
+        A0 = sp.bsr_matrix((vals, m.columns_np[:k], m.offsets_np[:rows + 1]), shape=(n, n))
+        return A0.toarray()
 
     def update(self):
         """Nodal rotations from the element rotations of the last assembly (solver.rot)."""
