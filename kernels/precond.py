@@ -126,6 +126,50 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
 
 
 @functools.lru_cache(maxsize=None)
+def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
+    """out += P x for a symmetric P stored as its upper-triangle blocks (block x block, zero past
+    the last row), half the bytes of the full matrix. One thread block of `block` threads per
+    stored block (I, J) and robot group g (launch dims (blocks, groups, block), block_dim =
+    block): the block goes to shared memory once; lane c adds column c's dot with x_I to z_J
+    and, off the diagonal, row c's dot with x_J to z_I. x is stored as for dense_apply, padded
+    to whole blocks; rows are read in a rotated order so the lanes hit distinct banks."""
+    T = int(block)
+    RB = int(robots_per_thread)
+    vecRB = wp.types.vector(RB, scalar)
+
+    @wp.kernel
+    def packed_symmetric_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
+                               block_col: wp.array(dtype=wp.int32), x: wp.array(dtype=vecRB), n: int,
+                               groups: int, num_robots: int, out: wp.array(dtype=scalar)):
+        k, g, c = wp.tid()
+        a = wp.tile_load(Pb, shape=(T, T), offset=(k * T, 0), storage="shared")
+        I = block_row[k]
+        J = block_col[k]
+        acc = vecRB()
+        for r in range(T):
+            acc = acc + scalar(a[r, c]) * x[(I * T + r) * groups + g]
+        j = J * T + c
+        if j < n:
+            for q in range(RB):
+                b = g * RB + q
+                if b < num_robots:
+                    wp.atomic_add(out, b * n + j, acc[q])
+        if I != J:
+            acc2 = vecRB()
+            for t in range(T):
+                cc = (t + c) % T
+                acc2 = acc2 + scalar(a[c, cc]) * x[(J * T + cc) * groups + g]
+            i = I * T + c
+            if i < n:
+                for q in range(RB):
+                    b = g * RB + q
+                    if b < num_robots:
+                        wp.atomic_add(out, b * n + i, acc2[q])
+
+    return packed_symmetric_apply
+
+
+@functools.lru_cache(maxsize=None)
 def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k):
     """C = A B for dense row-major A (M x K) and B (K x N) of type `scalar`, one thread block per
     (tile_m x tile_n) tile of C, launched with wp.launch_tiled over (ceil(M/tile_m),

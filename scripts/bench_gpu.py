@@ -15,8 +15,9 @@ Part 2, batches: B copies of the 709- and 1577-node trunks (tensions uniform in 
 cable) as one block-diagonal system (warpsoft.batch) with the default solver (on CUDA: warp-cg with
 the shared rotated rest inverse, CUDA graph; on the CPU CG on a lagged sparse LU): robot-steps
 per second for each B. On CUDA the rotated rest inverse's dense product is compared in both
-forms: "gemv" (one load of the float32 inverse per 8 robots) and "gemm" (a tiled matrix-matrix
-product over the robots, the inverse stored in the state's type).
+forms: "gemv" (one load of the float32 inverse per 8 robots), "packed" (the same with only its
+upper-triangle blocks stored) and "gemm" (a tiled matrix-matrix product over the robots, the
+inverse stored in the state's type).
 
     python scripts/bench_gpu.py --device cuda:0 [--dtypes float32 float64] [--steps 20] [--sizes ...]
         [--batches 1 16 256 1024] [--json out.json]
@@ -86,13 +87,17 @@ def robot_for(key):
 
 
 def variants(device, dofs, dense_max_dofs):
-    """(linear solver, preconditioner, graph) compared for one robot: on the CPU its default
-    solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the robot is small
-    enough, the rotated rest inverse, each replayed as a graph or launched from Python."""
+    """(linear solver, preconditioner, dense product, graph) compared for one robot: on the CPU its
+    default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
+    robot is small enough, the rotated rest inverse, each replayed as a graph or launched from
+    Python, and the rotated rest inverse's packed (upper-triangle) product in a graph."""
     if wp.get_device(device).is_cpu:
-        return [("scipy-lagged-lu", "-", False)]
-    pre = ["block-jacobi"] + (["rotated-rest-inverse"] if dofs <= dense_max_dofs else [])
-    return [("warp-cg", p, g) for p in pre for g in (False, True)]
+        return [("scipy-lagged-lu", "-", "-", False)]
+    out = [("warp-cg", "block-jacobi", "-", g) for g in (False, True)]
+    if dofs <= dense_max_dofs:
+        out += [("warp-cg", "rotated-rest-inverse", "gemv", g) for g in (False, True)]
+        out += [("warp-cg", "rotated-rest-inverse", "packed", True)]
+    return out
 
 
 def main(argv=None):
@@ -105,7 +110,7 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 16])
     ap.add_argument("--batch-meshes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
-    ap.add_argument("--products", nargs="*", default=["gemv", "gemm"], choices=["gemv", "gemm"],
+    ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
                     help="the batches' dense preconditioner products compared on CUDA")
     ap.add_argument("--json", default=None, help="write every row here too")
     a = ap.parse_args(argv)
@@ -114,26 +119,29 @@ def main(argv=None):
     rows = []
     print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), warp {wp.__version__}, CG tol {a.tol:g}, "
           f"median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""), flush=True)
-    print("| trunk | nodes | tets | dtype | solver | preconditioner | graph | ms/step | CG it/step | ms per CG it "
-          "| floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| trunk | nodes | tets | dtype | solver | preconditioner | product | graph | ms/step | CG it/step "
+          "| ms per CG it | floor per CG it [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
         eq = robot.equilibrium()
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for solver, pre, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
+            for solver, pre, product, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
-                    linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph)
+                    linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
+                    preconditioner_product=product if product != "-" else "auto")
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    initial_positions=eq.positions, **opts)
                 ms, its = measure(sim, u, a.steps)
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
-                           solver=solver, preconditioner=pre, graph=graph, ms_per_step=ms, cg_its_per_step=its,
+                           solver=solver, preconditioner=pre, product=product, graph=graph, ms_per_step=ms,
+                           cg_its_per_step=its,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
-                print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {graph} | {ms:.3f} | {its:.1f} | "
+                print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {product} | {graph} | "
+                      f"{ms:.3f} | {its:.1f} | "
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
                 del sim
@@ -150,7 +158,7 @@ def main(argv=None):
             for dtype in a.dtypes:
                 # gemm: the stored inverse in the state's type (the tiled product needs one type)
                 products = [(None, None)] if dev.is_cpu else [
-                    (p, "float32" if p == "gemv" else dtype) for p in a.products]
+                    (p, dtype if p == "gemm" else "float32") for p in a.products]
                 opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    initial_positions=layout.join([q_eq] * B), **opts)

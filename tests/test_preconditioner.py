@@ -179,7 +179,7 @@ def test_graph_replay_matches_uncaptured_steps(device):
     assert runs[True].info["linear_iterations"] > 0
 
 
-@pytest.mark.parametrize("device_side,product", [(False, "gemv"), (True, "gemv"), (True, "gemm")])
+@pytest.mark.parametrize("device_side,product", [(False, "gemv"), (True, "gemv"), (True, "gemm"), (True, "packed")])
 def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, device_side, product):
     youngs, tensions = [2e5, 3e5, 6e5, 4e5, 5e5], [[0.1], [0.05], [0.2], [0.0], [0.15]]
     alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.15, tensions=u)
@@ -190,7 +190,7 @@ def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, devic
                        preconditioner_storage="float64" if product == "gemm" else "float32")
     sim.solver.prepare(sim.dt)
     P = sim.solver.preconditioner
-    assert isinstance(P, RotatedRestInverse) and P.num_robots == 5 and P.P.shape == (3 * beam().num_nodes,) * 2
+    assert isinstance(P, RotatedRestInverse) and P.num_robots == 5 and P.dense().shape == (3 * beam().num_nodes,) * 2
     assert P.product == product
     if device_side:
         sim.control.tensions.assign(layout.join(tensions).astype(sim.model.np_dtype))
@@ -222,16 +222,18 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
     assert isinstance(sim.solver.preconditioner, BlockJacobi)
 
 
-@pytest.mark.parametrize("robots_per_thread,product", [(None, "gemv"), (2, "gemv"), (None, "gemm")])
+@pytest.mark.parametrize("robots_per_thread,product",
+                         [(None, "gemv"), (2, "gemv"), (None, "gemm"), (None, "packed"), (2, "packed")])
 def test_batched_dense_product_matches_numpy(device, robots_per_thread, product):
     """z_b = R_b A_0^{-1} R_b^T r_b for every robot b of a batch, whatever the grouping of robots
-    per thread (2 per thread leaves a padded group of one) or the tiles of the gemm product
-    (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles)."""
+    per thread (2 per thread leaves a padded group of one), the tiles of the gemm product
+    (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles) or the
+    packed upper-triangle blocks (8 x 8, the last one partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
     sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-10)
     s, m = sim.solver, sim.model
     P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage="float64", robots_per_thread=robots_per_thread,
-                                              product=product, tile=(8, 2, 4))
+                                              product=product, tile=(8, 2, 4), packed_block=8)
     assert P.product == product
     sim.run(0.05, tensions=[0.2, 0.1, 0.0, 0.3, 0.05])  # bent: the nodal rotations are not the identity
     R = P.R.numpy()
@@ -241,7 +243,9 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product)
     z = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
     P.operator.matvec(wp.array(r, dtype=m.vec3, device=m.device), wp.array(y, dtype=m.vec3, device=m.device),
                       z, 2.0, 0.5)
-    A0inv = P.P.numpy()
+    A0inv = P.dense()
+    assert A0inv.shape == (3 * beam().num_nodes,) * 2 and 3 * beam().num_nodes % 8 != 0
+    np.testing.assert_array_equal(A0inv, A0inv.T)
     n = A0inv.shape[0] // 3
     for b in range(5):
         sl = layout.nodes(b)

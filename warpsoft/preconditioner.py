@@ -34,13 +34,14 @@ import scipy.sparse as sp
 import warp as wp
 import warp.optim.linear as wla
 
-from kernels.precond import invert_diagonal_blocks, precond_kernels, tile_gemm_kernel
+from kernels.precond import invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, tile_gemm_kernel
 
 from .errors import ModelError
 
 log = logging.getLogger("warpsoft")
 
 PRECONDITIONERS = ("auto", "block-jacobi", "rotated-rest-inverse")
+DENSE_PRODUCTS = ("auto", "gemv", "packed", "gemm")
 
 
 class BlockJacobi:
@@ -98,18 +99,21 @@ class RotatedRestInverse:
             (default: all of them up to 8).
         blocks: (robots, nodes per robot) when the caller has checked the batch already.
         product: how the dense product runs: "gemv" (a thread per column chunk, robot group
-            and DOF; one load of A_0^{-1} serves `robots_per_thread` robots), "gemm" (a tiled
+            and DOF; one load of A_0^{-1} serves `robots_per_thread` robots), "packed" (only
+            the upper-triangle blocks of the symmetric A_0^{-1} are stored, `packed_block`
+            square, and each is read once for both of its products: half the bytes), "gemm" (a tiled
             matrix-matrix product P [x_1 ... x_B], one load of a tile serving `tile[1]` robots
             from shared memory; needs the state and storage types equal), or "auto" (gemm for
             batches of at least `gemm_min_robots` robots where the types allow it).
         tile: (rows, robots, inner) of one thread block's tile in the gemm product.
+        packed_block: the block size of the packed product (its threads per block).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
     """
 
     name = "rotated-rest-inverse"
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
-                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128):
+                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32):
         m = self.model = solver.model
         blocks = _robot_blocks(m) if blocks is None else blocks
         if blocks is None:
@@ -120,8 +124,8 @@ class RotatedRestInverse:
         if storage not in ("float32", "float64"):
             raise ModelError(f"preconditioner storage must be 'float32' or 'float64'; got {storage!r}")
         pscalar = wp.float32 if storage == "float32" else wp.float64
-        if product not in ("auto", "gemv", "gemm"):
-            raise ModelError(f"dense product must be 'auto', 'gemv' or 'gemm'; got {product!r}")
+        if product not in DENSE_PRODUCTS:
+            raise ModelError(f"dense product must be one of {DENSE_PRODUCTS}; got {product!r}")
         same_type = pscalar == m.scalar
         if product == "gemm" and not same_type:
             raise ModelError(f"the gemm product needs the stored inverse in the state's type ({m.dtype}); "
@@ -137,8 +141,23 @@ class RotatedRestInverse:
         # columns per thread: enough threads (~2^18) to cover the card's latency, few atomics
         self.chunk = int(max(32, min(1024, -(-n * n * self.groups // (1 << 18)))))
         self.chunks = -(-n // self.chunk)
-        A0 = self._rest_matrix(solver, n)
-        self.P = wp.array(self.dense_inverse(A0).astype(np.dtype(storage)), dtype=pscalar, device=m.device)
+        A0inv = self.dense_inverse(self._rest_matrix(solver, n)).astype(np.dtype(storage))
+        if product == "packed":
+            T = self.packed_block = int(packed_block)
+            nb = -(-n // T)
+            I, J = np.triu_indices(nb)
+            padded = np.zeros((nb * T, nb * T), dtype=A0inv.dtype)
+            padded[:n, :n] = A0inv
+            blocks = padded.reshape(nb, T, nb, T).transpose(0, 2, 1, 3)[I, J]  # (blocks, T, T)
+            self.P = wp.array(blocks.reshape(-1, T), dtype=pscalar, device=m.device)
+            self.block_row = wp.array(I.astype(np.int32), dtype=wp.int32, device=m.device)
+            self.block_col = wp.array(J.astype(np.int32), dtype=wp.int32, device=m.device)
+            self.packed = packed_symmetric_kernel(m.scalar, pscalar, RB, T)
+            rows = nb * T
+        else:
+            self.P = wp.array(A0inv, dtype=pscalar, device=m.device)
+            rows = n
+        del A0inv
         N, dev = m.num_nodes, m.device
         self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
         self.R = wp.zeros(N, dtype=m.mat33, device=dev)
@@ -152,7 +171,7 @@ class RotatedRestInverse:
             self.Z = wp.zeros((n, self.num_robots), dtype=m.scalar, device=dev)
         else:
             # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
-            self.t1 = wp.zeros(n * self.groups, dtype=self.kernels["vecRB"], device=dev)
+            self.t1 = wp.zeros(rows * self.groups, dtype=self.kernels["vecRB"], device=dev)
             self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)
             self.t2_flat = self.t2.view(m.scalar).flatten()
         self.rot = solver.rot
@@ -187,6 +206,19 @@ class RotatedRestInverse:
         A0 = sp.bsr_matrix((vals, m.columns_np[:k], m.offsets_np[:rows + 1]), shape=(n, n))
         return A0.toarray()
 
+    def dense(self):
+        """A_0^{-1} as stored (n x n numpy array, the storage type), whichever the product's layout."""
+        P = self.P.numpy()
+        if self.product != "packed":
+            return P
+        T, n = self.packed_block, 3 * self.robot_nodes
+        nb = -(-n // T)
+        full = np.zeros((nb, nb, T, T), dtype=P.dtype)
+        I, J = self.block_row.numpy(), self.block_col.numpy()
+        full[I, J] = P.reshape(-1, T, T)
+        full[J, I] = P.reshape(-1, T, T).transpose(0, 2, 1)
+        return full.transpose(0, 2, 1, 3).reshape(nb * T, nb * T)[:n, :n]
+
     def update(self):
         """Nodal rotations from the element rotations of the last assembly (solver.rot)."""
         m, k = self.model, self.kernels
@@ -209,8 +241,14 @@ class RotatedRestInverse:
         wp.launch(k["rotate_transpose"], m.num_nodes, device=m.device,
                   inputs=[self.R, x, self.robot_nodes, self.groups, self.t1])
         self.t2.zero_()
-        wp.launch(k["dense_apply"], (self.chunks, self.groups, n), device=m.device,
-                  inputs=[self.P, self.t1, n, self.chunk, self.groups, self.num_robots, self.t2_flat])
+        if self.product == "packed":
+            T = self.packed_block
+            wp.launch(self.packed, (self.block_row.shape[0], self.groups, T), block_dim=T, device=m.device,
+                      inputs=[self.P, self.block_row, self.block_col, self.t1, n, self.groups, self.num_robots,
+                              self.t2_flat])
+        else:
+            wp.launch(k["dense_apply"], (self.chunks, self.groups, n), device=m.device,
+                      inputs=[self.P, self.t1, n, self.chunk, self.groups, self.num_robots, self.t2_flat])
         wp.launch(k["rotate_axpby"], m.num_nodes, device=m.device,
                   inputs=[self.R, self.t2, y, m.scalar(alpha), m.scalar(beta), z])
 
