@@ -52,3 +52,20 @@ def test_batch_rejects_mixed_step_parameters():
         batch([a, b])
     with pytest.raises(ws.ModelError, match="at least one"):
         batch([])
+
+
+def test_batch_pattern_tiled_from_one_robot_equals_the_whole_mesh_pattern():
+    """The block pattern of B copies of one mesh, tiled from the first robot's, is the pattern
+    built from the joined mesh directly (offsets, columns, rows and every element's block
+    positions); a batch of two meshes takes the whole-mesh path."""
+    from warpsoft.model import batch_block_pattern, block_pattern
+
+    same = [beam(E, (8, 2, 2)) for E in (2e5, 3e5, 4e5)]
+    for group in (same, robots()):  # robots(): two meshes, the whole-mesh path
+        joined, layout = batch(group)
+        tets, N = joined.mesh.tets, joined.mesh.num_nodes
+        tiled = batch_block_pattern(tets, N, layout.node_offsets, layout.tet_offsets)
+        whole = block_pattern(tets, N)
+        assert len(tiled) == len(whole) == 4
+        for a, b in zip(tiled, whole):
+            np.testing.assert_array_equal(a, b)

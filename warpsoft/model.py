@@ -46,6 +46,28 @@ def block_pattern(tets: np.ndarray, num_nodes: int):
     return offsets, cols, rows, block_index
 
 
+def batch_block_pattern(tets: np.ndarray, num_nodes: int, node_offsets, tet_offsets):
+    """block_pattern of a batch of robots (warpsoft.batch), tiled from the first robot's
+    where every robot has its mesh (the block-diagonal pattern of B copies), else built whole."""
+    node_offsets, tet_offsets = np.asarray(node_offsets), np.asarray(tet_offsets)
+    B = len(node_offsets) - 1
+    n, T = np.diff(node_offsets), np.diff(tet_offsets)
+    if B < 2 or np.any(n != n[0]) or np.any(T != T[0]):
+        return block_pattern(tets, num_nodes)
+    n, T = int(n[0]), int(T[0])
+    local = tets.reshape(B, T, 4) - node_offsets[:-1, None, None]
+    if not np.all(local == local[0]):
+        return block_pattern(tets, num_nodes)
+    off1, cols1, rows1, bi1 = block_pattern(local[0], n)
+    k = len(cols1)
+    shift = np.arange(B)[:, None]
+    offsets = np.concatenate([[0], (off1[1:][None, :] + k * shift).ravel()])
+    cols = (cols1[None, :] + n * shift).ravel()
+    rows = (rows1[None, :] + n * shift).ravel()
+    block_index = (bi1[None, :, :] + k * shift[:, :, None]).reshape(-1, 16)
+    return offsets, cols, rows, block_index
+
+
 class Model:
     """A soft robot's arrays on one device, in one precision (SI units).
 
@@ -90,7 +112,10 @@ class Model:
         self.batch_dof_offsets = None if layout is None else 3 * np.asarray(layout.node_offsets, dtype=np.int64)
         self.batch_tet_offsets = None if layout is None else np.asarray(layout.tet_offsets, dtype=np.int64)
 
-        offsets, cols, rows, block_index = block_pattern(tets, N)
+        if layout is None:
+            offsets, cols, rows, block_index = block_pattern(tets, N)
+        else:
+            offsets, cols, rows, block_index = batch_block_pattern(tets, N, layout.node_offsets, layout.tet_offsets)
         self.nnzb = len(cols)
         self.block_index = wp.array(block_index.astype(np.int32), dtype=wp.int32, device=dev)
         self.block_row = wp.array(rows.astype(np.int32), dtype=wp.int32, device=dev)
