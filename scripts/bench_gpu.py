@@ -77,6 +77,16 @@ def measure(sim, u, steps):
     return 1e3 * sec, its
 
 
+def try_measure(sim, u, steps, label):
+    """measure(), or None with the error printed, so that one failing variant (a kernel that does
+    not compile for this card, say) does not cost the rest of the run."""
+    try:
+        return measure(sim, u, steps)
+    except Exception as e:  # noqa: BLE001 - reported and skipped, by design
+        print(f"| {label} | failed: {type(e).__name__}: {str(e).splitlines()[0][:200]} |", flush=True)
+        return None
+
+
 def robot_for(key):
     res = RESOLUTIONS[key]
     if res is None:
@@ -133,7 +143,10 @@ def main(argv=None):
                     preconditioner_product=product if product != "-" else "auto")
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    initial_positions=eq.positions, **opts)
-                ms, its = measure(sim, u, a.steps)
+                got = try_measure(sim, u, a.steps, f"~{key} {dtype} {pre} {product} graph={graph}")
+                if got is None:
+                    continue
+                ms, its = got
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
                            solver=solver, preconditioner=pre, product=product, graph=graph, ms_per_step=ms,
@@ -169,7 +182,10 @@ def main(argv=None):
                         sim.solver.preconditioner = None
                         sim._graphs.clear()
                         sim.reset(positions=layout.join([q_eq] * B))
-                    ms, its = measure(sim, u, a.steps)
+                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {product}")
+                    if got is None:
+                        continue
+                    ms, its = got
                     floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                     P = sim.solver.preconditioner
                     pre = P.name if P else sim.solver.linear_solver
