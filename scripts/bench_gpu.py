@@ -87,6 +87,24 @@ def try_measure(sim, u, steps, label):
         return None
 
 
+def equilibrium_positions(robot, key, cache_dir):
+    """The robot's static equilibrium positions [m], read from `cache_dir`/<key>.npy when a file
+    there has the robot's shape (the 100k-tet trunk's Newton solve takes minutes on the host,
+    which a device run would hold the GPU for), else solved and written there."""
+    import pathlib
+
+    path = None if cache_dir is None else pathlib.Path(cache_dir) / f"equilibrium-{key}.npy"
+    if path is not None and path.exists():
+        q = np.load(path)
+        if q.shape == (robot.num_nodes, 3):
+            return q
+    q = robot.equilibrium().positions
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, q)
+    return q
+
+
 def robot_for(key):
     res = RESOLUTIONS[key]
     if res is None:
@@ -123,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
                     help="the batches' dense preconditioner products compared on CUDA")
     ap.add_argument("--json", default=None, help="write every row here too")
+    ap.add_argument("--equilibrium-cache", default=None,
+                    help="folder of the trunks' static equilibria (read if there, else solved and written)")
     a = ap.parse_args(argv)
     dev = wp.get_device(a.device)
     bw = None if dev.is_cpu else copy_bandwidth(dev)
@@ -134,7 +154,7 @@ def main(argv=None):
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
-        eq = robot.equilibrium()
+        q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
             for solver, pre, product, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
@@ -142,7 +162,7 @@ def main(argv=None):
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product != "-" else "auto")
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
-                                   initial_positions=eq.positions, **opts)
+                                   initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {pre} {product} graph={graph}")
                 if got is None:
                     continue
@@ -163,7 +183,7 @@ def main(argv=None):
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.batch_meshes:
         robot = robot_for(key)
-        q_eq = robot.equilibrium().positions  # every robot starts at its equilibrium
+        q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)  # every robot starts there
         for B in a.batches:
             joined, layout = batch([robot] * B)
             rng = np.random.default_rng(B)
