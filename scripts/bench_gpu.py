@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 import numpy as np
@@ -69,17 +70,19 @@ def cg_iteration_bytes(solver):
 def measure(sim, u, steps):
     """Three warm-up steps (kernel compilation and the preconditioner; with a graph, the uncaptured
     first step and the captures of both state-swap directions), then the median over `steps`
-    timed steps: (ms/step, CG iterations/step)."""
+    timed steps: (ms/step, CG iterations/step, solves of the timed steps left above the tolerance)."""
     for _ in range(3):
         sim.step(u)
     wp.synchronize_device(sim.device)
+    failed = sim.solver.unconverged_solves
     sec, its, _ = time_steps(sim, u, steps)
-    return 1e3 * sec, its
+    return 1e3 * sec, its, sim.solver.unconverged_solves - failed
 
 
 def try_measure(sim, u, steps, label):
     """measure(), or None with the error printed, so that one failing variant (a kernel that does
     not compile for this card, say) does not cost the rest of the run."""
+    print(f"[{time.strftime('%H:%M:%S')}] {label}", file=sys.stderr, flush=True)
     try:
         return measure(sim, u, steps)
     except Exception as e:  # noqa: BLE001 - reported and skipped, by design
@@ -140,6 +143,8 @@ def main(argv=None):
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
                     help="the batches' dense preconditioner products compared on CUDA")
+    ap.add_argument("--max-iterations", type=int, default=20000,
+                    help="CG iteration cap per solve (a solve that reaches it is counted as unconverged)")
     ap.add_argument("--json", default=None, help="write every row here too")
     ap.add_argument("--equilibrium-cache", default=None,
                     help="folder of the trunks' static equilibria (read if there, else solved and written)")
@@ -150,8 +155,8 @@ def main(argv=None):
     print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), warp {wp.__version__}, CG tol {a.tol:g}, "
           f"median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""), flush=True)
     print("| trunk | nodes | tets | dtype | solver | preconditioner | product | graph | ms/step | CG it/step "
-          "| ms per CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| unconverged | ms per CG it | floor per CG it [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
@@ -162,25 +167,25 @@ def main(argv=None):
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product != "-" else "auto")
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
-                                   initial_positions=q_eq, **opts)
+                                   max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {pre} {product} graph={graph}")
                 if got is None:
                     continue
-                ms, its = got
+                ms, its, failed = got
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
                            solver=solver, preconditioner=pre, product=product, graph=graph, ms_per_step=ms,
-                           cg_its_per_step=its,
+                           cg_its_per_step=its, unconverged=failed,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
                 print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {product} | {graph} | "
-                      f"{ms:.3f} | {its:.1f} | "
+                      f"{ms:.3f} | {its:.1f} | {failed} | "
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
                 del sim
     print("\n| trunk | dtype | B | nodes in batch | preconditioner | product | ms/step | robot-steps/s | CG it/step "
-          "| ms per CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| unconverged | ms per CG it | floor per CG it [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.batch_meshes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)  # every robot starts there
@@ -193,8 +198,9 @@ def main(argv=None):
                 products = [(None, None)] if dev.is_cpu else [
                     (p, dtype if p == "gemm" else "float32") for p in a.products]
                 opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs)
+                print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
-                                   initial_positions=layout.join([q_eq] * B), **opts)
+                                   max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
                 for product, storage in products:
                     if product is not None:
                         # the same simulator with another product: a new preconditioner, new captures
@@ -205,18 +211,18 @@ def main(argv=None):
                     got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {product}")
                     if got is None:
                         continue
-                    ms, its = got
+                    ms, its, failed = got
                     floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                     P = sim.solver.preconditioner
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", "-")
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,
-                               robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its,
+                               robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its, unconverged=failed,
                                ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                     rows.append(row)
                     print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {pre} | {product} | {ms:.3f} | "
-                          f"{1e3 * B / ms:.0f} | {its:.1f} | {'-' if not its else f'{ms / its:.4f}'} | "
+                          f"{1e3 * B / ms:.0f} | {its:.1f} | {failed} | {'-' if not its else f'{ms / its:.4f}'} | "
                           f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
                 del sim
     if a.json:

@@ -43,21 +43,24 @@ def main(argv=None):
 
     ref, t_ref, _ = run("cpu", "float64", "scipy-direct", None)
     disp = np.linalg.norm(ref - eq.positions)
+    # each row is printed as it comes, so a run cut off by a time limit keeps what it did
+    print(f"trunk: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets; {a.steps} steps from the equilibrium, "
+          f"cable 0 at 0.3 N; CPU reference (scipy LU) {t_ref:.1f} s; device {wp.get_device('cuda:0').name}")
+    print("| dtype | CG tol | rel. diff. positions | rel. diff. displacement | target | pass | CG it/step "
+          "| unconverged | wall [s] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     rows = []
     for dtype, tol, target in (("float64", a.tol64, 1e-9), ("float32", a.tol32, 1e-4)):
         q, t, info = run("cuda:0", dtype, "warp-cg", tol)
         rel = float(np.linalg.norm(q - ref) / np.linalg.norm(ref))
         rel_d = float(np.linalg.norm(q - ref) / disp)
-        rows.append(dict(dtype=dtype, tol=tol, rel_positions=rel, rel_displacement=rel_d, target=target,
-                         passed=rel <= target, wall_s=t, cg_iterations_per_step=info["linear_iterations"] / a.steps,
-                         unconverged=info["unconverged_solves"]))
-    print(f"trunk: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets; {a.steps} steps from the equilibrium, "
-          f"cable 0 at 0.3 N; CPU reference (scipy LU) {t_ref:.1f} s; device {wp.get_device('cuda:0').name}")
-    print("| dtype | CG tol | rel. diff. positions | rel. diff. displacement | target | pass | CG it/step | wall [s] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-    for r in rows:
+        r = dict(dtype=dtype, tol=tol, rel_positions=rel, rel_displacement=rel_d, target=target,
+                 passed=rel <= target, wall_s=t, cg_iterations_per_step=info["linear_iterations"] / a.steps,
+                 unconverged=info["unconverged_solves"])
+        rows.append(r)
         print(f"| {r['dtype']} | {r['tol']:.0e} | {r['rel_positions']:.2e} | {r['rel_displacement']:.2e} | "
-              f"{r['target']:.0e} | {r['passed']} | {r['cg_iterations_per_step']:.0f} | {r['wall_s']:.1f} |")
+              f"{r['target']:.0e} | {r['passed']} | {r['cg_iterations_per_step']:.0f} | {r['unconverged']} | "
+              f"{r['wall_s']:.1f} |", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=2)
