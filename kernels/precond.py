@@ -47,6 +47,14 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
 
     vecRB = wp.types.vector(RB, scalar)
 
+    @wp.func
+    def rotated_axpby(R: mat33, x: vec3, alpha: scalar, beta: scalar, y: wp.array(dtype=vec3), p: int):
+        # alpha R x + beta y[p]  (the LinearOperator convention of warp.optim.linear; y unread at beta = 0)
+        rx = alpha * (R * x)
+        if beta == scalar(0.0):
+            return rx
+        return rx + beta * y[p]
+
     @wp.kernel
     def rotate_transpose(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), nodes_per_robot: int,
                          groups: int, out: wp.array(dtype=vecRB)):
@@ -68,13 +76,9 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
     @wp.kernel
     def rotate_axpby(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), y: wp.array(dtype=vec3),
                      alpha: scalar, beta: scalar, z: wp.array(dtype=vec3)):
-        # z_i = alpha R_i x_i + beta y_i  (the LinearOperator convention of warp.optim.linear)
+        # z_i = alpha R_i x_i + beta y_i
         i = wp.tid()
-        rx = alpha * (R[i] * x[i])
-        if beta == scalar(0.0):
-            z[i] = rx
-        else:
-            z[i] = rx + beta * y[i]
+        z[i] = rotated_axpby(R[i], x[i], alpha, beta, y, i)
 
     @wp.kernel
     def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=vecRB), n: int, chunk: int,
@@ -114,11 +118,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         p = wp.tid()
         b = p // nodes_per_robot
         a = p - b * nodes_per_robot
-        rx = alpha * (R[p] * vec3(Z[3 * a, b], Z[3 * a + 1, b], Z[3 * a + 2, b]))
-        if beta == scalar(0.0):
-            z[p] = rx
-        else:
-            z[p] = rx + beta * y[p]
+        z[p] = rotated_axpby(R[p], vec3(Z[3 * a, b], Z[3 * a + 1, b], Z[3 * a + 2, b]), alpha, beta, y, p)
 
     return dict(vecRB=vecRB, accumulate_rotations=accumulate_rotations, nodal_rotations=nodal_rotations,
                 rotate_transpose=rotate_transpose, rotate_axpby=rotate_axpby, dense_apply=dense_apply,

@@ -76,8 +76,9 @@ class ImplicitEuler:
             block Jacobi above).
         preconditioner_storage: "float32" (default) or "float64" storage of the dense inverse.
         dense_max_dofs: the largest robot (in DOFs) "auto" gives the dense preconditioner.
-        preconditioner_product: the dense preconditioner's product, "auto", "gemv" or "gemm"
-            (a tiled matrix-matrix product over the robots of a batch; see
+        preconditioner_product: the dense preconditioner's product, one of
+            warpsoft.preconditioner.DENSE_PRODUCTS ("auto", "gemv", "packed": half the bytes,
+            "gemm": a tiled matrix-matrix product over the robots of a batch; see
             warpsoft.preconditioner.RotatedRestInverse).
     """
 
@@ -192,11 +193,14 @@ class ImplicitEuler:
             self.preconditioner.update()
 
     # ---------------------------------------------------------------- solves
-    def _scipy_matrix(self):
+    def _scipy_matrix(self, block_rows=None):
+        """The step matrix A on the host (scipy BSR, float64); with `block_rows` only its leading
+        block_rows x block_rows part (the first robot of a batch: only those blocks are copied)."""
         m = self.model
-        vals = m.A.values.numpy().reshape(-1, 3, 3).astype(np.float64, copy=False)
-        N = m.num_nodes
-        return sp.bsr_matrix((vals, m.columns_np, m.offsets_np), shape=(3 * N, 3 * N))
+        N = m.num_nodes if block_rows is None else int(block_rows)
+        k = int(m.offsets_np[N])
+        vals = m.A.values[:k].numpy().reshape(-1, 3, 3).astype(np.float64, copy=False)
+        return sp.bsr_matrix((vals, m.columns_np[:k], m.offsets_np[:N + 1]), shape=(3 * N, 3 * N))
 
     def _block_jacobi(self, A):
         inv = np.linalg.inv(A.data[self.model.diagonal_blocks_np])

@@ -30,7 +30,6 @@ import logging
 
 import numpy as np
 import scipy.linalg as sla
-import scipy.sparse as sp
 import warp as wp
 import warp.optim.linear as wla
 
@@ -141,7 +140,7 @@ class RotatedRestInverse:
         # columns per thread: enough threads (~2^18) to cover the card's latency, few atomics
         self.chunk = int(max(32, min(1024, -(-n * n * self.groups // (1 << 18)))))
         self.chunks = -(-n // self.chunk)
-        A0inv = self.dense_inverse(self._rest_matrix(solver, n)).astype(np.dtype(storage))
+        A0inv = self.dense_inverse(self._rest_matrix(solver)).astype(np.dtype(storage))
         if product == "packed":
             T = self.packed_block = int(packed_block)
             nb = -(-n // T)
@@ -193,18 +192,14 @@ class RotatedRestInverse:
             raise ModelError(f"inverting the rest-shape step matrix failed (LAPACK potri info {info})")
         return np.triu(inv) + np.triu(inv, 1).T
 
-    def _rest_matrix(self, solver, n):
+    def _rest_matrix(self, solver):
         """A_0 of the first robot: the step matrix assembled at the rest shape, on the host."""
         m = self.model
         zero_v = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
         tens = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=m.device)
         solver.assemble(m.X, zero_v, m.X, tens, self.h, first=True)
-        # only the first robot's block rows travel to the host (a batch is block-diagonal)
-        rows = self.robot_nodes
-        k = int(m.offsets_np[rows])
-        vals = m.A.values[:k].numpy().reshape(-1, 3, 3).astype(np.float64)
-        A0 = sp.bsr_matrix((vals, m.columns_np[:k], m.offsets_np[:rows + 1]), shape=(n, n))
-        return A0.toarray()
+        # only the first robot's blocks travel to the host (a batch is block-diagonal)
+        return solver._scipy_matrix(block_rows=self.robot_nodes).toarray()
 
     def dense(self):
         """A_0^{-1} as stored (n x n numpy array, the storage type), whichever the product's layout."""
