@@ -18,6 +18,7 @@ from typing import Any
 
 import warp as wp
 
+from kernels.cg import robot_step_func
 from kernels.fem import fem_kernels
 
 
@@ -29,6 +30,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
     vec3, mat33 = fk["vec3"], fk["mat33"]
     polar_rotation = fk["polar_rotation"]
     RB = int(robots_per_thread)
+    robot_step = robot_step_func(scalar)
 
     @wp.kernel
     def accumulate_rotations(tets: wp.array2d(dtype=wp.int32), weight: wp.array(dtype=scalar),
@@ -57,10 +59,12 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
 
     @wp.kernel
     def rotate_transpose(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), nodes_per_robot: int,
-                         groups: int, out: wp.array(dtype=vecRB)):
+                         groups: int, out: wp.array(dtype=scalar)):
         # one thread per node p of the batch (robot b, node a): y = R_p^T x_p, stored DOF-major,
-        # robots interleaved: out[j groups + g][k] = y of robot b = g RB + k at its DOF j = 3 a + c,
-        # so that one load brings a DOF of RB robots (entries of missing robots stay zero)
+        # robots interleaved: entry k of vector j groups + g is y of robot b = g RB + k at its DOF
+        # j = 3 a + c, so that one load brings a DOF of RB robots (entries of missing robots stay
+        # zero). `out` is that vecRB array as flat scalars: each thread stores only its own
+        # components (the robots of a group are other threads)
         p = wp.tid()
         b = p // nodes_per_robot
         a = p - b * nodes_per_robot
@@ -68,10 +72,13 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         g = b // RB
         k = b - g * RB
         for c in range(3):
-            idx = (3 * a + c) * groups + g
-            v = out[idx]
-            v[k] = y[c]
-            out[idx] = v
+            out[((3 * a + c) * groups + g) * RB + k] = y[c]
+
+    @wp.kernel
+    def rotate_transpose_nodes(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
+        # out_i = R_i^T x_i (one thread per node; the gemm product's input, robot-major)
+        i = wp.tid()
+        out[i] = wp.transpose(R[i]) * x[i]
 
     @wp.kernel
     def rotate_axpby(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), y: wp.array(dtype=vec3),
@@ -82,10 +89,12 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
 
     @wp.kernel
     def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=vecRB), n: int, chunk: int,
-                    groups: int, num_robots: int, out: wp.array(dtype=scalar)):
+                    groups: int, num_robots: int, out: wp.array(dtype=scalar), cg_S: wp.array2d(dtype=scalar),
+                    cg_F: wp.array(dtype=wp.int32), cg_tol_sq: scalar, cg_step: int):
         # out[b n + i] += sum_{j in chunk c} P[j, i] x_b[j] for the RB robots b = g RB + k of group g
         # (x as rotate_transpose stores it). P is symmetric: thread i reads column i, so a warp's
-        # loads of row j are contiguous; one load of P serves RB robots.
+        # loads of row j are contiguous; one load of P serves RB robots. With cg_step, thread
+        # (0, g, 0) also takes the fused CG's robot_step for the robots of group g (kernels/cg.py).
         c, g, i = wp.tid()
         j0 = c * chunk
         j1 = wp.min(j0 + chunk, n)
@@ -96,33 +105,12 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
             b = g * RB + k
             if b < num_robots:
                 wp.atomic_add(out, b * n + i, acc[k])
-
-    @wp.kernel
-    def rotate_transpose_columns(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), nodes_per_robot: int,
-                                 num_robots: int, out: wp.array2d(dtype=scalar)):
-        # one thread per (node a, robot b), robots fastest so that the stores are contiguous:
-        # out[3 a + c, b] = (R_p^T x_p)[c], p = b n + a (the right-hand sides of the dense product
-        # as the columns of an n x B matrix)
-        t = wp.tid()
-        a = t // num_robots
-        b = t - a * num_robots
-        p = b * nodes_per_robot + a
-        y = wp.transpose(R[p]) * x[p]
-        for c in range(3):
-            out[3 * a + c, b] = y[c]
-
-    @wp.kernel
-    def rotate_axpby_columns(R: wp.array(dtype=mat33), Z: wp.array2d(dtype=scalar), nodes_per_robot: int,
-                             y: wp.array(dtype=vec3), alpha: scalar, beta: scalar, z: wp.array(dtype=vec3)):
-        # one thread per node p = b n + a of the batch: z_p = alpha R_p Z[3a:3a+3, b] + beta y_p
-        p = wp.tid()
-        b = p // nodes_per_robot
-        a = p - b * nodes_per_robot
-        z[p] = rotated_axpby(R[p], vec3(Z[3 * a, b], Z[3 * a + 1, b], Z[3 * a + 2, b]), alpha, beta, y, p)
+                if cg_step != 0 and c == 0 and i == 0:
+                    robot_step(b, cg_S, cg_F, cg_tol_sq, num_robots)
 
     return dict(vecRB=vecRB, accumulate_rotations=accumulate_rotations, nodal_rotations=nodal_rotations,
-                rotate_transpose=rotate_transpose, rotate_axpby=rotate_axpby, dense_apply=dense_apply,
-                rotate_transpose_columns=rotate_transpose_columns, rotate_axpby_columns=rotate_axpby_columns)
+                rotate_transpose=rotate_transpose, rotate_transpose_nodes=rotate_transpose_nodes,
+                rotate_axpby=rotate_axpby, dense_apply=dense_apply)
 
 
 @functools.lru_cache(maxsize=None)
@@ -132,16 +120,24 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
     stored block (I, J) and robot group g (launch dims (blocks, groups, block), block_dim =
     block): the block goes to shared memory once; lane c adds column c's dot with x_I to z_J
     and, off the diagonal, row c's dot with x_J to z_I. x is stored as for dense_apply, padded
-    to whole blocks; rows are read in a rotated order so the lanes hit distinct banks."""
+    to whole blocks; rows are read in a rotated order so the lanes hit distinct banks. With
+    cg_step, thread (0, g, 0) also takes the fused CG's robot_step (as dense_apply)."""
     T = int(block)
     RB = int(robots_per_thread)
     vecRB = wp.types.vector(RB, scalar)
+    robot_step = robot_step_func(scalar)
 
     @wp.kernel
     def packed_symmetric_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
                                block_col: wp.array(dtype=wp.int32), x: wp.array(dtype=vecRB), n: int,
-                               groups: int, num_robots: int, out: wp.array(dtype=scalar)):
+                               groups: int, num_robots: int, out: wp.array(dtype=scalar),
+                               cg_S: wp.array2d(dtype=scalar), cg_F: wp.array(dtype=wp.int32), cg_tol_sq: scalar,
+                               cg_step: int):
         k, g, c = wp.tid()
+        if cg_step != 0 and k == 0 and c == 0:  # the fused CG's robot_step, as in dense_apply
+            for q in range(RB):
+                if g * RB + q < num_robots:
+                    robot_step(g * RB + q, cg_S, cg_F, cg_tol_sq, num_robots)
         a = wp.tile_load(Pb, shape=(T, T), offset=(k * T, 0), storage="shared")
         I = block_row[k]
         J = block_col[k]

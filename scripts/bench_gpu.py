@@ -8,13 +8,14 @@ bandwidth sets for one CG iteration: the bytes one iteration must move (the BSR 
 indices once, the vector gathers, the CG vector updates and, with the rotated rest inverse, its
 dense matrix once) over the card's copy bandwidth measured here (a large device-to-device copy,
 bytes read + written). Variants compared in the same run: the preconditioner (block Jacobi or the
-rotated rest-shape inverse, warpsoft.preconditioner) and, on CUDA, the step replayed as a CUDA
-graph or launched from Python with CG's host check every 10 iterations.
+rotated rest-shape inverse, warpsoft.preconditioner), the CG (warp.optim.linear's "warp-cg" or
+the fused "fused-cg", warpsoft.fused_cg) and, on CUDA, the step replayed as a CUDA graph or
+launched from Python (warp-cg: CG's host check every 10 iterations).
 
 Part 2, batches: B copies of the 709- and 1577-node trunks (tensions uniform in [0, 0.1] N per
-cable) as one block-diagonal system (warpsoft.batch) with the default solver (on CUDA: warp-cg with
-the shared rotated rest inverse, CUDA graph; on the CPU CG on a lagged sparse LU): robot-steps
-per second for each B. On CUDA the rotated rest inverse's dense product is compared in both
+cable) as one block-diagonal system (warpsoft.batch) (on CUDA: each of `--solvers` with the
+shared rotated rest inverse, CUDA graph; on the CPU CG on a lagged sparse LU): robot-steps
+per second for each B. On CUDA the rotated rest inverse's dense product is compared in its
 forms: "gemv" (one load of the float32 inverse per 8 robots), "packed" (the same with only its
 upper-triangle blocks stored) and "gemm" (a tiled matrix-matrix product over the robots, the
 inverse stored in the state's type).
@@ -117,17 +118,25 @@ def robot_for(key):
     return generated_trunk(resolution=res)
 
 
-def variants(device, dofs, dense_max_dofs):
+def variants(device, dofs, dense_max_dofs, solvers):
     """(linear solver, preconditioner, dense product, graph) compared for one robot: on the CPU its
     default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
     robot is small enough, the rotated rest inverse, each replayed as a graph or launched from
-    Python, and the rotated rest inverse's packed (upper-triangle) product in a graph."""
+    Python, and the rotated rest inverse's packed (upper-triangle) product in a graph; fused-cg
+    with each of them in a graph."""
     if wp.get_device(device).is_cpu:
         return [("scipy-lagged-lu", "-", "-", False)]
-    out = [("warp-cg", "block-jacobi", "-", g) for g in (False, True)]
-    if dofs <= dense_max_dofs:
-        out += [("warp-cg", "rotated-rest-inverse", "gemv", g) for g in (False, True)]
-        out += [("warp-cg", "rotated-rest-inverse", "packed", True)]
+    dense = dofs <= dense_max_dofs
+    out = []
+    if "warp-cg" in solvers:
+        out += [("warp-cg", "block-jacobi", "-", g) for g in (False, True)]
+        if dense:
+            out += [("warp-cg", "rotated-rest-inverse", "gemv", g) for g in (False, True)]
+            out += [("warp-cg", "rotated-rest-inverse", "packed", True)]
+    if "fused-cg" in solvers:
+        out += [("fused-cg", "block-jacobi", "-", True)]
+        if dense:
+            out += [("fused-cg", "rotated-rest-inverse", p, True) for p in ("gemv", "packed")]
     return out
 
 
@@ -143,6 +152,8 @@ def main(argv=None):
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
                     help="the batches' dense preconditioner products compared on CUDA")
+    ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
+                    help="the CG implementations compared on CUDA")
     ap.add_argument("--max-iterations", type=int, default=20000,
                     help="CG iteration cap per solve (a solve that reaches it is counted as unconverged)")
     ap.add_argument("--json", default=None, help="write every row here too")
@@ -162,13 +173,13 @@ def main(argv=None):
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for solver, pre, product, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs):
+            for solver, pre, product, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs, a.solvers):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product != "-" else "auto")
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
-                got = try_measure(sim, u, a.steps, f"~{key} {dtype} {pre} {product} graph={graph}")
+                got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph}")
                 if got is None:
                     continue
                 ms, its, failed = got
@@ -183,9 +194,9 @@ def main(argv=None):
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
                 del sim
-    print("\n| trunk | dtype | B | nodes in batch | preconditioner | product | ms/step | robot-steps/s | CG it/step "
+    print("\n| trunk | dtype | B | nodes in batch | solver | preconditioner | product | ms/step | robot-steps/s | CG it/step "
           "| unconverged | ms per CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.batch_meshes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)  # every robot starts there
@@ -195,20 +206,19 @@ def main(argv=None):
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
                 # gemm: the stored inverse in the state's type (the tiled product needs one type)
-                products = [(None, None)] if dev.is_cpu else [
-                    (p, dtype if p == "gemm" else "float32") for p in a.products]
-                opts = {} if dev.is_cpu else dict(linear_solver="warp-cg", dense_max_dofs=a.dense_max_dofs)
+                configs = [(None, None, None)] if dev.is_cpu else [
+                    (solver, p, dtype if p == "gemm" else "float32") for solver in a.solvers for p in a.products]
+                opts = {} if dev.is_cpu else dict(dense_max_dofs=a.dense_max_dofs)
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
-                for product, storage in products:
+                for solver, product, storage in configs:
                     if product is not None:
-                        # the same simulator with another product: a new preconditioner, new captures
-                        sim.solver.preconditioner_product, sim.solver.preconditioner_storage = product, storage
-                        sim.solver.preconditioner = None
-                        sim._graphs.clear()
+                        # the same simulator (model, batch) with another solver: new preconditioner, captures
+                        sim.configure_solver(linear_solver=solver, preconditioner_product=product,
+                                             preconditioner_storage=storage)
                         sim.reset(positions=layout.join([q_eq] * B))
-                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {product}")
+                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {product}")
                     if got is None:
                         continue
                     ms, its, failed = got
@@ -216,12 +226,13 @@ def main(argv=None):
                     P = sim.solver.preconditioner
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", "-")
-                    row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes, preconditioner=pre,
+                    row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
+                               solver=sim.solver.linear_solver, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,
                                robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its, unconverged=failed,
                                ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                     rows.append(row)
-                    print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {pre} | {product} | {ms:.3f} | "
+                    print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {sim.solver.linear_solver} | {pre} | {product} | {ms:.3f} | "
                           f"{1e3 * B / ms:.0f} | {its:.1f} | {failed} | {'-' if not its else f'{ms / its:.4f}'} | "
                           f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
                 del sim

@@ -3,10 +3,10 @@
 The trunk (the shared SoftRobots mesh if found, else the generated one with
 preset "softrobots") is started at its static equilibrium and pulled by cable 0
 for `--steps` implicit steps, on the CPU (scipy sparse LU, exact) and on CUDA
-(warp-cg at a tight tolerance), in float64 and float32. Prints the relative
+(each of `--solvers` at a tight tolerance), in float64 and float32. Prints the relative
 difference of the final positions: targets 1e-9 (float64) and 1e-4 (float32).
 
-    python scripts/check_cuda.py [--steps 100] [--tol64 1e-14] [--tol32 1e-6]
+    python scripts/check_cuda.py [--steps 100] [--tol64 1e-14] [--tol32 1e-6] [--solvers warp-cg fused-cg]
 """
 from __future__ import annotations
 
@@ -26,6 +26,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--tol64", type=float, default=1e-14)
     ap.add_argument("--tol32", type=float, default=1e-6)
+    ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"])
+    ap.add_argument("--device", default="cuda:0", help="the device compared with the CPU reference")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     robot = shared_trunk() if (SHARED / "trunk.vtk").exists() else generated_trunk("softrobots")
@@ -45,20 +47,21 @@ def main(argv=None):
     disp = np.linalg.norm(ref - eq.positions)
     # each row is printed as it comes, so a run cut off by a time limit keeps what it did
     print(f"trunk: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets; {a.steps} steps from the equilibrium, "
-          f"cable 0 at 0.3 N; CPU reference (scipy LU) {t_ref:.1f} s; device {wp.get_device('cuda:0').name}")
-    print("| dtype | CG tol | rel. diff. positions | rel. diff. displacement | target | pass | CG it/step "
+          f"cable 0 at 0.3 N; CPU reference (scipy LU) {t_ref:.1f} s; device {wp.get_device(a.device).name}")
+    print("| solver | dtype | CG tol | rel. diff. positions | rel. diff. displacement | target | pass | CG it/step "
           "| unconverged | wall [s] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     rows = []
-    for dtype, tol, target in (("float64", a.tol64, 1e-9), ("float32", a.tol32, 1e-4)):
-        q, t, info = run("cuda:0", dtype, "warp-cg", tol)
+    for solver, (dtype, tol, target) in [(s, c) for c in (("float64", a.tol64, 1e-9), ("float32", a.tol32, 1e-4))
+                                         for s in a.solvers]:
+        q, t, info = run(a.device, dtype, solver, tol)
         rel = float(np.linalg.norm(q - ref) / np.linalg.norm(ref))
         rel_d = float(np.linalg.norm(q - ref) / disp)
-        r = dict(dtype=dtype, tol=tol, rel_positions=rel, rel_displacement=rel_d, target=target,
+        r = dict(solver=solver, dtype=dtype, tol=tol, rel_positions=rel, rel_displacement=rel_d, target=target,
                  passed=rel <= target, wall_s=t, cg_iterations_per_step=info["linear_iterations"] / a.steps,
                  unconverged=info["unconverged_solves"])
         rows.append(r)
-        print(f"| {r['dtype']} | {r['tol']:.0e} | {r['rel_positions']:.2e} | {r['rel_displacement']:.2e} | "
+        print(f"| {solver} | {r['dtype']} | {r['tol']:.0e} | {r['rel_positions']:.2e} | {r['rel_displacement']:.2e} | "
               f"{r['target']:.0e} | {r['passed']} | {r['cg_iterations_per_step']:.0f} | {r['unconverged']} | "
               f"{r['wall_s']:.1f} |", flush=True)
     if a.json:

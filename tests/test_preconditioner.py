@@ -13,6 +13,9 @@ from warpsoft.batch import batch
 from warpsoft.errors import ModelError
 from warpsoft.preconditioner import BlockJacobi, RotatedRestInverse, make_preconditioner
 
+# the device-side CGs: warp.optim.linear's and the fused one (warpsoft.fused_cg)
+CG_SOLVERS = ["warp-cg", "fused-cg"]
+
 
 def beam(young=3e5, cells=(8, 2, 2), length=0.05):
     mesh = ws.meshes.beam(size=(length, 0.01, 0.01), cells=cells)
@@ -74,28 +77,30 @@ def test_dense_inverse_and_its_errors():
         RotatedRestInverse.dense_inverse(-A)
 
 
+@pytest.mark.parametrize("solver", CG_SOLVERS)
 @pytest.mark.parametrize("preconditioner", ["block-jacobi", "rotated-rest-inverse"])
-def test_warp_cg_matches_sparse_lu(device, preconditioner):
+def test_warp_cg_matches_sparse_lu(device, preconditioner, solver):
     u = [0.05]
     ref = ws.Simulator(beam(), dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
-    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12,
+    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-12,
                        preconditioner=preconditioner)
     tr = sim.run(0.1, tensions=u)
     d = np.abs(ref.positions - ref.positions[0]).max()
     assert np.abs(tr.positions - ref.positions).max() < 1e-9 * d + 1e-15
     its = tr.info["linear_iterations"] / tr.info["steps"]
     if preconditioner == "rotated-rest-inverse":
-        assert its < 0.25 * ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12,
+        assert its < 0.25 * ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-12,
                                          preconditioner="block-jacobi").run(0.1, tensions=u).info[
                                              "linear_iterations"] / tr.info["steps"]
 
 
-def test_device_side_step_matches_host_checked_step(device):
+@pytest.mark.parametrize("solver", CG_SOLVERS)
+def test_device_side_step_matches_host_checked_step(device, solver):
     """The step a CUDA graph captures (CG stopped by a device-side test, counters on the device)
     gives the host-checked step's states; its iterations and step counter are counted on the device."""
     out = {}
     for device_side in (False, True):
-        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-11)
+        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-11)
         sim.control.tensions.assign(np.array([0.05], dtype=sim.model.np_dtype))
         s = sim.solver
         s.prepare(sim.dt)
@@ -109,9 +114,10 @@ def test_device_side_step_matches_host_checked_step(device):
     assert np.abs(out[True] - out[False]).max() <= 1e-9 * d
 
 
-def test_device_side_step_counts_unconverged_solves_and_reports_the_failing_step(device):
+@pytest.mark.parametrize("solver", CG_SOLVERS)
+def test_device_side_step_counts_unconverged_solves_and_reports_the_failing_step(device, solver):
     limit = 2e-4  # [m/s]: gravity makes the beam faster than this within the steps
-    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12, max_iterations=2,
+    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-12, max_iterations=2,
                        preconditioner="block-jacobi", max_speed=limit)
     s = sim.solver
     s.prepare(sim.dt)
@@ -140,8 +146,9 @@ def feedback_beam_and_gain():
     return robot, lin, Wb, collocated_damping(lin, Wb, 5.0)
 
 
+@pytest.mark.parametrize("solver", CG_SOLVERS)
 @pytest.mark.parametrize("graph", [False, True])
-def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, graph):
+def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, graph, solver):
     """The implicit feedback's Woodbury solve as device work (captured in the graph) gives the host
     solve's trajectory and applied tensions; the exact reference is the sparse-LU host solve."""
     from warpsoft.feedback import StateFeedback
@@ -150,7 +157,7 @@ def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, g
     q_start = robot.equilibrium([0.3, 0.1]).positions
     runs = {}
     for name, opts in (("lu", dict(linear_solver="scipy-direct")),
-                       ("device", dict(device=device, linear_solver="warp-cg", tol=1e-12, graph=graph))):
+                       ("device", dict(device=device, linear_solver=solver, tol=1e-12, graph=graph))):
         sim = ws.Simulator(robot, dt=0.01, initial_positions=q_start, **opts)
         fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0)
         # with warp-cg every step's Woodbury solve is device work, captured or not
@@ -163,15 +170,16 @@ def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, g
     np.testing.assert_allclose(got.tensions, ref.tensions, atol=1e-8 * np.abs(ref.tensions).max())
 
 
-def test_graph_replay_matches_uncaptured_steps(device):
+@pytest.mark.parametrize("solver", CG_SOLVERS)
+def test_graph_replay_matches_uncaptured_steps(device, solver):
     """The captured, replayed step (a CUDA graph, or Warp's CPU graph on the cpu device) equals the
     uncaptured one; a solver that needs the host cannot be captured, and says so."""
-    with pytest.raises(ws.ModelError, match="graph=True needs linear_solver='warp-cg'"):
+    with pytest.raises(ws.ModelError, match="graph=True needs linear_solver 'warp-cg' or 'fused-cg'"):
         ws.Simulator(beam(), dt=0.01, linear_solver="scipy-direct", graph=True)
-    assert ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg").graph is (device != "cpu")
+    assert ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver).graph is (device != "cpu")
     runs = {}
     for graph in (False, True):
-        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="warp-cg", tol=1e-11, graph=graph)
+        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-11, graph=graph)
         runs[graph] = sim.run(0.2, tensions=lambda t, s: [0.05 + 0.05 * np.sin(20 * t)])
         assert sim.graph is graph and (len(sim._graphs) == 2) is graph
     d = np.abs(runs[False].positions - runs[False].positions[0]).max()
@@ -179,13 +187,14 @@ def test_graph_replay_matches_uncaptured_steps(device):
     assert runs[True].info["linear_iterations"] > 0
 
 
+@pytest.mark.parametrize("solver", CG_SOLVERS)
 @pytest.mark.parametrize("device_side,product", [(False, "gemv"), (True, "gemv"), (True, "gemm"), (True, "packed")])
-def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, device_side, product):
+def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, device_side, product, solver):
     youngs, tensions = [2e5, 3e5, 6e5, 4e5, 5e5], [[0.1], [0.05], [0.2], [0.0], [0.15]]
     alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.15, tensions=u)
              for E, u in zip(youngs, tensions)]
     joined, layout = batch([beam(E) for E in youngs])
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-12,
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=solver, tol=1e-12,
                        preconditioner_product=product,
                        preconditioner_storage="float64" if product == "gemm" else "float32")
     sim.solver.prepare(sim.dt)

@@ -105,10 +105,10 @@ class StateFeedback:
             self._u_applied_device = False
 
     def implicit_solve(self, solver, h, device_side=False):
-        """Solve (A - U G) dv = rhs by Woodbury (m extra solves of A). With warp-cg (and always
+        """Solve (A - U G) dv = rhs by Woodbury (m extra solves of A). With warp-cg or fused-cg (and always
         when `device_side`) the solve is device work without a host synchronisation
         (capturable); the scipy solvers solve on the host."""
-        if device_side or solver.linear_solver == "warp-cg":
+        if device_side or solver.on_device:
             return self._implicit_solve_device(solver, h)
         self._u_applied_device = False
         model = self.model
@@ -140,8 +140,8 @@ class StateFeedback:
         (I - G Y) w = G x0 in one thread, dv = x0 + Y w, u = u_k + G dv."""
         model, k, dev = self.model, self.kernels, self.model.device
         m, N, S = self.m, model.num_nodes, model.scalar
-        if solver.linear_solver != "warp-cg":
-            raise ModelError("the device-side implicit feedback needs linear_solver='warp-cg'")
+        if not solver.on_device:
+            raise ModelError("the device-side implicit feedback needs linear_solver 'warp-cg' or 'fused-cg'")
         if self._device is None:
             arr = lambda a: wp.array(np.ascontiguousarray(a, dtype=model.np_dtype), dtype=S, device=dev)
             self._device = dict(

@@ -28,6 +28,9 @@ on the CPU):
   synchronisation at all (CG stops on a device-side test, iterations and
   unconverged solves are counted on the device), so it can be captured in a
   CUDA graph (Simulator(graph=...)).
+- "fused-cg": the same preconditioned CG in three kernel launches per iteration
+  (warpsoft.fused_cg: Chronopoulos-Gear recurrences, the preconditioner's
+  rotations folded into the vector kernels); device-side and capturable as warp-cg.
 Soft robots make M + h D + h^2 K stiffness-dominated (the SoftRobots trunk at
 h = 0.01 s needs about 1700 block-Jacobi CG iterations at a relative tolerance
 of 1e-8), which is why the CPU default leans on a factorisation and the GPU
@@ -55,7 +58,8 @@ from .preconditioner import PRECONDITIONERS, make_preconditioner
 
 log = logging.getLogger("warpsoft")
 
-LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg")
+LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg", "fused-cg")
+DEVICE_SOLVERS = ("warp-cg", "fused-cg")  # the solvers whose step stays on the Warp device (capturable)
 
 
 class ImplicitEuler:
@@ -71,7 +75,7 @@ class ImplicitEuler:
             in float64, 1e-5 in float32).
         max_iterations: iteration cap of the iterative solve.
         max_speed: a node faster than this [m/s] (or NaN) means the step ran away.
-        preconditioner: of "warp-cg", one of warpsoft.preconditioner.PRECONDITIONERS
+        preconditioner: of "warp-cg" and "fused-cg", one of warpsoft.preconditioner.PRECONDITIONERS
             ("auto": the rotated rest-shape inverse up to `dense_max_dofs` DOFs per robot,
             block Jacobi above).
         preconditioner_storage: "float32" (default) or "float64" storage of the dense inverse.
@@ -118,6 +122,7 @@ class ImplicitEuler:
         self.preconditioner_product = preconditioner_product
         self.preconditioner = None  # built by prepare(h) for warp-cg
         self._cg = {}  # check_every -> warp.optim.linear.CG functor
+        self._fused = None  # the FusedCG of "fused-cg", built with the preconditioner
         self.consistent_mass = bool(np.any(m.M.values.numpy().reshape(-1, 9)[m.block_row.numpy() != m.block_col.numpy()]))
         self.last_iterations = 0
         self._host_iterations = 0
@@ -125,6 +130,12 @@ class ImplicitEuler:
         self.refactor_iterations = int(refactor_iterations)
         self._lu = None
         self.factorizations = 0
+
+    @property
+    def on_device(self) -> bool:
+        """Whether the linear solve runs on the Warp device (one of DEVICE_SOLVERS): the step can
+        then run without host synchronisation and be captured in a CUDA graph."""
+        return self.linear_solver in DEVICE_SOLVERS
 
     @property
     def total_iterations(self) -> int:
@@ -142,9 +153,9 @@ class ImplicitEuler:
 
     def prepare(self, h):
         """Build what a step of h [s] needs before it can run on the device alone (the
-        preconditioner of warp-cg, from the rest-shape matrix at this h). Synchronises;
-        a no-op once done for this h."""
-        if self.linear_solver != "warp-cg":
+        preconditioner of warp-cg and fused-cg, from the rest-shape matrix at this h).
+        Synchronises; a no-op once done for this h."""
+        if not self.on_device:
             return
         p = self.preconditioner
         if p is not None and getattr(p, "h", h) == h:
@@ -155,6 +166,7 @@ class ImplicitEuler:
                                                   storage=self.preconditioner_storage,
                                                   product=self.preconditioner_product)
         self._cg = {}
+        self._fused = None
 
     # ---------------------------------------------------------------- pieces
     def _mass_times(self, v, out):
@@ -218,7 +230,7 @@ class ImplicitEuler:
         no host synchronisation; the iterations go to `device_counts` and 0 is returned;
         `b`, `x` (device arrays like rhs, dv) replace rhs and dv there."""
         m = self.model
-        if self.linear_solver == "warp-cg":
+        if self.on_device:
             return self._warp_solve(device_side, b, x)
         A = self._scipy_matrix()
         if self.linear_solver in ("scipy-direct", "scipy-lagged-lu"):
@@ -256,7 +268,9 @@ class ImplicitEuler:
 
     def _warp_solve(self, device_side, b=None, x=None):
         if self.preconditioner is None:
-            raise ModelError("ImplicitEuler.prepare(h) must run before a warp-cg solve")
+            raise ModelError(f"ImplicitEuler.prepare(h) must run before a {self.linear_solver} solve")
+        if self.linear_solver == "fused-cg":
+            return self._fused_solve(device_side, b, x)
         if device_side:
             its, r_sq, atol_sq = self._cg_functor(0)(b=b, x=x)
             wp.launch(count_solve, atol_sq.shape[0], device=self.model.device,
@@ -266,6 +280,21 @@ class ImplicitEuler:
         if float(res) > float(tol):
             self._unconverged(int(its), float(res) / max(float(tol), 1e-300) * self.tol)
         return int(its)
+
+    def _fused_solve(self, device_side, b, x):
+        if self._fused is None:
+            from .fused_cg import FusedCG
+
+            self._fused = FusedCG(self, self.tol, self.max_iterations)
+        b = self.rhs if b is None else b
+        x = self.dv if x is None else x
+        if device_side:
+            self._fused.solve(b, x, counts=self.device_counts)
+            return 0
+        its, unconverged, rel = self._fused.solve(b, x)
+        if unconverged:
+            self._unconverged(its, rel)
+        return its
 
     def _warp_operator(self):
         """The step matrix for warp.optim.linear: the BSR itself, or, for a batch of robots, an
@@ -376,8 +405,8 @@ class ImplicitEuler:
         m, k, dev = self.model, self.model.kernels, self.model.device
         h = float(dt)
         implicit_fb = feedback is not None and getattr(feedback, "implicit", False)
-        if device_side and self.linear_solver != "warp-cg":
-            raise ModelError(f"a device-side step needs linear_solver='warp-cg'; got {self.linear_solver!r}")
+        if device_side and not self.on_device:
+            raise ModelError(f"a device-side step needs linear_solver in {DEVICE_SOLVERS}; got {self.linear_solver!r}")
         self.prepare(h)
         wp.copy(self.v_k, state_in.v)
         wp.copy(self.y, state_in.q)

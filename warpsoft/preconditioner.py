@@ -20,9 +20,11 @@ iterations, against 1100-1300 for Jacobi. Its cost is one dense product per iter
 
     "block-jacobi": z = D^{-1} r with D the 3x3 diagonal blocks of A (any size).
 
-Each object exposes `operator` (a warp.optim.linear.LinearOperator for CG's `M`) and
-`update()`, launched after every assembly; neither synchronises with the host, so both can
-be captured in a CUDA graph.
+Each object exposes `operator` (a warp.optim.linear.LinearOperator for CG's `M`),
+`update()`, launched after every assembly, and what the fused CG (warpsoft.fused_cg) needs:
+`fused_layout` (where its input R^T r goes, kernels/cg.py), `fused_PA`/`fused_Y` (u_i =
+PA_i Y_i is the preconditioned residual at node i) and `fused_product(S, F, tol_sq)`. None
+of them synchronises with the host, so all can be captured in a CUDA graph.
 """
 from __future__ import annotations
 
@@ -33,6 +35,7 @@ import scipy.linalg as sla
 import warp as wp
 import warp.optim.linear as wla
 
+from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
 from kernels.precond import invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, tile_gemm_kernel
 
 from .errors import ModelError
@@ -47,6 +50,7 @@ class BlockJacobi:
     """z = D^{-1} r, D the 3x3 diagonal blocks of the step matrix (refreshed by `update`)."""
 
     name = "block-jacobi"
+    fused_layout = LAYOUT_NONE
 
     def __init__(self, solver):
         m = solver.model
@@ -56,6 +60,12 @@ class BlockJacobi:
         self.kernels = precond_kernels(m.scalar, m.scalar, 1)
         n3 = 3 * m.num_nodes
         self.operator = wla.LinearOperator((n3, n3), m.mat33, m.device, self._matvec)
+        self.fused_PA, self.fused_Y = self.inv, None  # u = D^{-1} r (Y: the fused CG's own residual)
+
+    def fused_product(self, S, F, tol_sq):
+        """Nothing to launch: u = D^{-1} r is read on the fly by the fused CG (False: it takes
+        the robot step itself)."""
+        return False
 
     def update(self):
         m = self.model
@@ -104,7 +114,8 @@ class RotatedRestInverse:
             matrix-matrix product P [x_1 ... x_B], one load of a tile serving `tile[1]` robots
             from shared memory; needs the state and storage types equal), or "auto" (gemm for
             batches of at least `gemm_min_robots` robots where the types allow it).
-        tile: (rows, robots, inner) of one thread block's tile in the gemm product.
+        tile: (robots, DOFs, inner) of one thread block's tile in the gemm product
+            [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric).
         packed_block: the block size of the packed product (its threads per block).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
     """
@@ -161,18 +172,24 @@ class RotatedRestInverse:
         self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
         self.R = wp.zeros(N, dtype=m.mat33, device=dev)
         self.R.assign(np.tile(np.eye(3), (N, 1, 1)).astype(m.np_dtype))
+        self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)  # the product A_0^{-1} R^T r, one vec3 per node
         if product == "gemm":
-            # R^T r of robot b as column b of an n x B matrix, and the product's n x B result
+            # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
             self.gemm = tile_gemm_kernel(m.scalar, *self.tile)
-            self.X = wp.zeros((n, self.num_robots), dtype=m.scalar, device=dev)
-            self.Z = wp.zeros((n, self.num_robots), dtype=m.scalar, device=dev)
+            self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
+            self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
+            self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
+            self.fused_layout = LAYOUT_NODES
         else:
             # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
             self.t1 = wp.zeros(rows * self.groups, dtype=self.kernels["vecRB"], device=dev)
-            self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)
+            self.t1_flat = self.t1.view(m.scalar).flatten()
             self.t2_flat = self.t2.view(m.scalar).flatten()
+            self.fused_layout = LAYOUT_INTERLEAVED
+            self._no_cg = (wp.zeros((1, NUM_SCALARS), dtype=m.scalar, device=dev), wp.zeros(1, dtype=wp.int32, device=dev))
+        self.fused_PA, self.fused_Y = self.R, self.t2
         self.rot = solver.rot
         # volume weights of order one (raw volumes ~1e-9 m^3 underflow the polar factor's tests in float32)
         vol = m.vol.numpy().astype(np.float64)
@@ -221,29 +238,40 @@ class RotatedRestInverse:
         wp.launch(k["accumulate_rotations"], m.num_tets, device=m.device, inputs=[m.tets, self.weights, self.rot, self.acc])
         wp.launch(k["nodal_rotations"], m.num_nodes, device=m.device, inputs=[self.acc, m.polar_iterations, self.R])
 
-    def _matvec(self, x, y, z, alpha, beta):
-        m, k = self.model, self.kernels
+    def fused_product(self, S, F, tol_sq):
+        """t2 = A_0^{-1} (R^T r) from the input the fused CG wrote (t1 or gemm_in), t2 zeroed by it where
+        the product accumulates. gemv and packed also take the CG's robot step (True)."""
+        return self._product(S, F, tol_sq, 1)
+
+    def _product(self, S, F, tol_sq, cg_step):
+        m = self.model
         n = 3 * self.robot_nodes
         if self.product == "gemm":
-            B, (tm, tn, tk) = self.num_robots, self.tile
-            wp.launch(k["rotate_transpose_columns"], m.num_nodes, device=m.device,
-                      inputs=[self.R, x, self.robot_nodes, B, self.X])
-            wp.launch_tiled(self.gemm, dim=[-(-n // tm), -(-B // tn)], block_dim=self.block_dim, device=m.device,
-                            inputs=[self.P, self.X, -(-n // tk), self.Z])
-            wp.launch(k["rotate_axpby_columns"], m.num_nodes, device=m.device,
-                      inputs=[self.R, self.Z, self.robot_nodes, y, m.scalar(alpha), m.scalar(beta), z])
-            return
-        wp.launch(k["rotate_transpose"], m.num_nodes, device=m.device,
-                  inputs=[self.R, x, self.robot_nodes, self.groups, self.t1])
-        self.t2.zero_()
+            tm, tn, tk = self.tile
+            wp.launch_tiled(self.gemm, dim=[-(-self.num_robots // tm), -(-n // tn)], block_dim=self.block_dim,
+                            device=m.device, inputs=[self.gemm_rows, self.P, -(-n // tk), self.t2_rows])
+            return False
         if self.product == "packed":
             T = self.packed_block
             wp.launch(self.packed, (self.block_row.shape[0], self.groups, T), block_dim=T, device=m.device,
                       inputs=[self.P, self.block_row, self.block_col, self.t1, n, self.groups, self.num_robots,
-                              self.t2_flat])
+                              self.t2_flat, S, F, m.scalar(tol_sq), cg_step])
         else:
-            wp.launch(k["dense_apply"], (self.chunks, self.groups, n), device=m.device,
-                      inputs=[self.P, self.t1, n, self.chunk, self.groups, self.num_robots, self.t2_flat])
+            wp.launch(self.kernels["dense_apply"], (self.chunks, self.groups, n), device=m.device,
+                      inputs=[self.P, self.t1, n, self.chunk, self.groups, self.num_robots, self.t2_flat,
+                              S, F, m.scalar(tol_sq), cg_step])
+        return True
+
+    def _matvec(self, x, y, z, alpha, beta):
+        m, k = self.model, self.kernels
+        if self.product == "gemm":
+            wp.launch(k["rotate_transpose_nodes"], m.num_nodes, device=m.device, inputs=[self.R, x, self.gemm_in])
+            self._product(None, None, 0.0, 0)
+        else:
+            wp.launch(k["rotate_transpose"], m.num_nodes, device=m.device,
+                      inputs=[self.R, x, self.robot_nodes, self.groups, self.t1_flat])
+            self.t2.zero_()
+            self._product(*self._no_cg, 0.0, 0)
         wp.launch(k["rotate_axpby"], m.num_nodes, device=m.device,
                   inputs=[self.R, self.t2, y, m.scalar(alpha), m.scalar(beta), z])
 

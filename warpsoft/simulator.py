@@ -30,8 +30,8 @@ class Simulator:
         graph: capture each step (assembly, preconditioned CG with a device-side
             stopping test, cable forces, an explicit controller's kernels) once as a graph
             and replay it, so a step makes no host synchronisation. None (default): on CUDA
-            devices that support conditional graph nodes (CUDA 12.4+ driver) with warp-cg.
-            True on the cpu device uses Warp's experimental CPU graph capture (warp-cg).
+            devices that support conditional graph nodes (CUDA 12.4+ driver) with warp-cg or
+            fused-cg. True on the cpu device uses Warp's experimental CPU graph capture.
             A controller's implicit (Woodbury) treatment is captured too.
         **solver_options: passed to `ImplicitEuler` (newton_iterations,
             linear_solver, tol, max_iterations, max_speed, preconditioner, ...).
@@ -45,23 +45,36 @@ class Simulator:
         self.dt = float(dt)
         self.pull_only = bool(pull_only)
         self.model = robot.model(device, dtype)
-        self.solver = ImplicitEuler(self.model, **solver_options)
         self.control = self.model.control()
         self._states = [self.model.state(), self.model.state()]
+        self._assigned_u = None  # the host tensions last copied to the device
+        self._make_solver(graph, solver_options)
+        self.reset(initial_positions, initial_velocities)
+
+    def _make_solver(self, graph, solver_options):
+        self.solver = ImplicitEuler(self.model, **solver_options)
+        self._solver_options = dict(solver_options)
         dev = self.model.device
-        warp_cg = self.solver.linear_solver == "warp-cg"
+        warp_cg = self.solver.on_device
         conditional = dev.is_cpu or wp.is_conditional_graph_supported()
         if graph and not (warp_cg and conditional):
             raise ModelError(
-                f"graph=True needs linear_solver='warp-cg' and, on CUDA, conditional graph nodes (CUDA 12.4+ "
+                f"graph=True needs linear_solver 'warp-cg' or 'fused-cg' and, on CUDA, conditional graph nodes (CUDA 12.4+ "
                 f"driver); got solver {self.solver.linear_solver!r} on {dev}"
                 + ("" if conditional else " without conditional graph support")
             )
         self.graph = (dev.is_cuda and warp_cg and conditional) if graph is None else bool(graph)
         self._graphs = {}  # (input state index, feedback) -> captured step
         self._loaded = False  # Warp modules of the device-side step loaded (a first uncaptured step ran)
-        self._assigned_u = None  # the host tensions last copied to the device
-        self.reset(initial_positions, initial_velocities)
+        self._graph_option = graph
+
+    def configure_solver(self, **solver_options):
+        """Change options of the implicit solver (those of `ImplicitEuler`: linear_solver,
+        preconditioner, preconditioner_product, tol, ...) keeping the state and the clock: the
+        solver, its preconditioner and the captured step graphs are made anew. Returns self."""
+        self._make_solver(self._graph_option, {**self._solver_options, **solver_options})
+        self.solver.reset_counter(self.steps)
+        return self
 
     @property
     def device(self):
@@ -240,7 +253,7 @@ class Simulator:
         self._check()
         wall = _time.perf_counter() - t0
         unconverged = self.solver.unconverged_solves - unconv0
-        if unconverged and self.solver.linear_solver == "warp-cg":
+        if unconverged and self.solver.on_device:
             log.warning("%d linear solve(s) of this run stopped at max_iterations = %d above tol = %.1e",
                         unconverged, self.solver.max_iterations, self.solver.tol)
         info = dict(steps=n_steps, wall_time_s=wall, device=str(self.model.device), dtype=self.model.dtype,

@@ -1,0 +1,237 @@
+"""Warp kernels of the fused preconditioned CG (warpsoft.fused_cg).
+
+Chronopoulos-Gear CG (Chronopoulos & Gear 1989; the "single-synchronisation" form of
+Saad, Iterative Methods, 2nd ed., sec. 9.x; Ghysels & Vanroose 2014, alg. 2): both dot
+products of an iteration are taken from the same vectors, so an iteration needs one
+reduction phase instead of two:
+
+    gamma_i = (r_i, u_i),  delta_i = (w_i, u_i),   u_i = M r_i,  w_i = A u_i
+    beta_i  = gamma_i / gamma_{i-1},  alpha_i = gamma_i / (delta_i - beta_i gamma_i / alpha_{i-1})
+              (i = 0: beta = 0, alpha = gamma / delta)
+    p_i = u_i + beta_i p_{i-1},  s_i = w_i + beta_i s_{i-1}   (s_i = A p_i)
+    x_{i+1} = x_i + alpha_i p_i,  r_{i+1} = r_i - alpha_i s_i
+
+An iteration is three kernels: `cg_update` (the recurrences, r.r, and the preconditioner's
+input R^T r), the preconditioner product (whose one thread per robot also takes the robot's
+convergence test and rolls its scalars over: `robot_step`), and `cg_matvec` (w = A u with
+u = PA Y read on the fly, PA Y being R y for the rotated rest inverse and D^{-1} r for block
+Jacobi, and the two dot products; its thread 0 sets the loop condition). Every robot of a
+batch has its own scalars (row b of S) and stops on its own test (its flag F[b]); robots
+never couple. The per-node kernels run one thread per node in blocks of `wp.block_dim()`
+threads: a block that lies within one robot sums its dot products in shared memory first
+(one atomic per block), a block across two robots adds per thread.
+
+Scalars of robot b, S[b, :]: GAMMA, DELTA, GAMMA_OLD, ALPHA_OLD (0 before the first
+iteration), ALPHA_NEW, RR (r.r, being summed), BB (b.b), RR_LAST (r.r at the last test).
+Integers F: F[b] = 1 once robot b converged,
+F[B] = robots still running (counted by robot_step), F[B+1] = iterations done.
+"""
+
+import functools
+
+import warp as wp
+
+from kernels.fem import fem_kernels
+
+GAMMA, DELTA, GAMMA_OLD, ALPHA_OLD, ALPHA_NEW, RR, BB, RR_LAST = range(8)
+NUM_SCALARS = 8
+
+# where the preconditioner's input R^T r goes (see warpsoft.preconditioner)
+LAYOUT_NONE = 0         # block Jacobi: u = D^{-1} r is read on the fly, no product
+LAYOUT_INTERLEAVED = 1  # gemv / packed: DOF-major, the RB robots of a group interleaved (flat scalars)
+LAYOUT_NODES = 2        # gemm: one vec3 per node, robot-major (a B x n matrix)
+
+
+@functools.lru_cache(maxsize=None)
+def robot_step_func(scalar):
+    """robot_step(b, S, F, tol_sq, B): robot b's convergence test (r.r <= tol^2 b.b) and the
+    roll-over of its scalars (r.r kept in RR_LAST, RR zeroed for the next sum), run by one thread
+    per robot between cg_update and cg_matvec."""
+
+    @wp.func
+    def robot_step(b: int, S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), tol_sq: scalar, B: int):
+        if F[b] == 0:
+            if S[b, RR] <= tol_sq * S[b, BB]:
+                F[b] = 1
+            else:
+                wp.atomic_add(F, B, 1)
+        S[b, RR_LAST] = S[b, RR]
+        S[b, RR] = scalar(0.0)
+        S[b, ALPHA_OLD] = S[b, ALPHA_NEW]
+        S[b, GAMMA_OLD] = S[b, GAMMA]
+        S[b, GAMMA] = scalar(0.0)
+        S[b, DELTA] = scalar(0.0)
+
+    return robot_step
+
+
+@functools.lru_cache(maxsize=None)
+def cg_kernels(scalar, layout, robots_per_group):
+    """The fused CG kernels for state type `scalar`, the preconditioner input `layout` and
+    (LAYOUT_INTERLEAVED) `robots_per_group` robots interleaved per group."""
+    fk = fem_kernels(scalar)
+    vec3, mat33 = fk["vec3"], fk["mat33"]
+    RB = int(robots_per_group)
+    robot_step = robot_step_func(scalar)
+
+    @wp.func
+    def robot_add(S: wp.array2d(dtype=scalar), b: int, col: int, uniform: bool, v: scalar, lane: int):
+        # S[b, col] += v over the threads of a block: one atomic per block when the block lies in one robot
+        if uniform:
+            t = wp.tile_sum(wp.tile(v))
+            if lane == 0:
+                wp.atomic_add(S, b, col, t[0])
+        else:
+            wp.atomic_add(S, b, col, v)
+
+    @wp.func
+    def block_robot(node_robot: wp.array(dtype=wp.int32), blk: int, num_nodes: int):
+        # (robot of the block's last node, whether the whole block lies in it)
+        bd = wp.block_dim()
+        b1 = node_robot[wp.min(blk * bd + bd - 1, num_nodes - 1)]
+        return b1, node_robot[wp.min(blk * bd, num_nodes - 1)] == b1
+
+    @wp.func
+    def write_input(p: int, R: mat33, r: vec3, nodes_per_robot: int, groups: int,
+                    inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
+        # the preconditioner's input R^T r of node p, in its layout (one scalar store per component:
+        # threads of other robots write the other components of an interleaved entry)
+        if wp.static(layout == LAYOUT_INTERLEAVED):
+            y = wp.transpose(R) * r
+            b = p // nodes_per_robot
+            a = p - b * nodes_per_robot
+            g = b // RB
+            k = b - g * RB
+            for c in range(3):
+                inp_flat[((3 * a + c) * groups + g) * RB + k] = y[c]
+        if wp.static(layout == LAYOUT_NODES):
+            inp_nodes[p] = wp.transpose(R) * r
+
+    @wp.kernel
+    def cg_reset(S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), num_robots: int):
+        # one thread per robot: zero its scalars and flag; F[B] = 0, F[B+1] = -1 (the prologue's
+        # cg_matvec counts to 0)
+        b = wp.tid()
+        for c in range(NUM_SCALARS):
+            S[b, c] = scalar(0.0)
+        F[b] = 0
+        if b == 0:
+            F[num_robots] = 0
+            F[num_robots + 1] = -1
+
+    @wp.kernel
+    def cg_init(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33),
+                rhs: wp.array(dtype=vec3), x: wp.array(dtype=vec3), PA: wp.array(dtype=mat33),
+                r: wp.array(dtype=vec3), y: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
+                S: wp.array2d(dtype=scalar), nodes_per_robot: int, groups: int, num_nodes: int,
+                inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
+        # r = b - A x, b.b, r.r and the preconditioner's first input (one thread per node)
+        blk, lane = wp.tid()
+        p = blk * wp.block_dim() + lane
+        b, uniform = block_robot(node_robot, blk, num_nodes)
+        bb = scalar(0.0)
+        rr = scalar(0.0)
+        if p < num_nodes:
+            b = node_robot[p]
+            acc = rhs[p]
+            for k in range(offsets[p], offsets[p + 1]):
+                acc = acc - values[k] * x[columns[k]]
+            r[p] = acc
+            bb = wp.dot(rhs[p], rhs[p])
+            rr = wp.dot(acc, acc)
+            if wp.static(layout == LAYOUT_INTERLEAVED):
+                y[p] = vec3()
+            write_input(p, PA[p], acc, nodes_per_robot, groups, inp_flat, inp_nodes)
+        robot_add(S, b, BB, uniform, bb, lane)
+        robot_add(S, b, RR, uniform, rr, lane)
+
+    @wp.kernel
+    def cg_update(PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
+                  x: wp.array(dtype=vec3), r: wp.array(dtype=vec3), pv: wp.array(dtype=vec3),
+                  sv: wp.array(dtype=vec3), y: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
+                  robot_start: wp.array(dtype=wp.int32), S: wp.array2d(dtype=scalar),
+                  F: wp.array(dtype=wp.int32), nodes_per_robot: int, groups: int, num_nodes: int,
+                  inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
+        # the recurrences of one iteration (one thread per node; a converged robot stays as it is)
+        blk, lane = wp.tid()
+        p = blk * wp.block_dim() + lane
+        b, uniform = block_robot(node_robot, blk, num_nodes)
+        rr = scalar(0.0)
+        if p < num_nodes:
+            b = node_robot[p]
+            u = PA[p] * Y[p]
+            rp = r[p]
+            if F[b] == 0:
+                g = S[b, GAMMA]
+                d = S[b, DELTA]
+                ao = S[b, ALPHA_OLD]
+                alpha = g / d
+                pn = u
+                sn = w[p]
+                if ao != scalar(0.0):
+                    beta = g / S[b, GAMMA_OLD]
+                    alpha = g / (d - beta * g / ao)
+                    pn = u + beta * pv[p]
+                    sn = sn + beta * sv[p]
+                pv[p] = pn
+                sv[p] = sn
+                x[p] = x[p] + alpha * pn
+                rp = rp - alpha * sn
+                r[p] = rp
+                if p == robot_start[b]:
+                    S[b, ALPHA_NEW] = alpha
+            rr = wp.dot(rp, rp)
+            if wp.static(layout == LAYOUT_INTERLEAVED):
+                y[p] = vec3()  # the product accumulates into y
+            write_input(p, PA[p], rp, nodes_per_robot, groups, inp_flat, inp_nodes)
+        robot_add(S, b, RR, uniform, rr, lane)
+
+    @wp.kernel
+    def cg_robot_step(S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), tol_sq: scalar, num_robots: int):
+        # robot_step for preconditioners whose product does not take it (one thread per robot)
+        robot_step(wp.tid(), S, F, tol_sq, num_robots)
+
+    @wp.kernel
+    def cg_matvec(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
+                  values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
+                  r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
+                  S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
+                  max_iterations: int,
+                  num_robots: int, num_nodes: int):
+        # w = A u (u = PA Y), gamma = r.u, delta = w.u; thread 0 counts the iteration and sets the
+        # loop condition (robots still running and iterations left)
+        blk, lane = wp.tid()
+        p = blk * wp.block_dim() + lane
+        b, uniform = block_robot(node_robot, blk, num_nodes)
+        ru = scalar(0.0)
+        wu = scalar(0.0)
+        if p < num_nodes:
+            b = node_robot[p]
+            acc = vec3()
+            for k in range(offsets[p], offsets[p + 1]):
+                j = columns[k]
+                acc = acc + values[k] * (PA[j] * Y[j])
+            u = PA[p] * Y[p]
+            w[p] = acc
+            ru = wp.dot(r[p], u)
+            wu = wp.dot(acc, u)
+        robot_add(S, b, GAMMA, uniform, ru, lane)
+        robot_add(S, b, DELTA, uniform, wu, lane)
+        if p == 0:
+            it = F[num_robots + 1] + 1
+            F[num_robots + 1] = it
+            running = F[num_robots]
+            F[num_robots] = 0
+            cond[0] = wp.where(running > 0 and it < max_iterations, 1, 0)
+
+    @wp.kernel
+    def cg_count(F: wp.array(dtype=wp.int32), num_robots: int, counts: wp.array(dtype=wp.int64)):
+        # after a solve (one thread per robot): counts[0] += iterations, counts[1] += robots not converged
+        b = wp.tid()
+        if b == 0:
+            counts[0] = counts[0] + wp.int64(F[num_robots + 1])
+        if F[b] == 0:
+            wp.atomic_add(counts, 1, wp.int64(1))
+
+    return dict(cg_reset=cg_reset, cg_init=cg_init, cg_update=cg_update, cg_robot_step=cg_robot_step,
+                cg_matvec=cg_matvec, cg_count=cg_count)

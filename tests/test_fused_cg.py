@@ -1,0 +1,145 @@
+"""The fused CG (warpsoft.fused_cg, Chronopoulos-Gear recurrences in three launches per iteration).
+
+Independent truths: a textbook preconditioned CG (Hestenes-Stiefel recurrences, two reductions per
+iteration) in numpy on the same matrix and the same preconditioner, written out densely (in exact
+arithmetic both give the same iterates); a sparse LU solve; each robot of a batch run alone.
+"""
+import numpy as np
+import pytest
+import warp as wp
+
+import warpsoft as ws
+from warpsoft.batch import batch
+from warpsoft.fused_cg import FusedCG
+
+from test_preconditioner import beam
+
+
+def textbook_pcg(A, b, M, x0, tol, max_iterations=10000):
+    """Hestenes-Stiefel PCG with the dense preconditioner M; (x, iterations) to ||r|| <= tol ||b||."""
+    x = x0.copy()
+    r = b - A @ x
+    z = M @ r
+    p = z.copy()
+    rz = r @ z
+    for k in range(max_iterations):
+        if np.linalg.norm(r) <= tol * np.linalg.norm(b):
+            return x, k
+        Ap = A @ p
+        alpha = rz / (p @ Ap)
+        x += alpha * p
+        r -= alpha * Ap
+        z = M @ r
+        rz, rz_old = r @ z, rz
+        p = z + (rz / rz_old) * p
+    raise AssertionError("textbook PCG did not converge")
+
+
+def bent_solver(device, preconditioner, product="gemv"):
+    """A fused-cg solver with its matrix and right-hand side assembled on the beam bent by its
+    cable (element rotations far from the rest shape's)."""
+    robot = beam()
+    eq = robot.equilibrium([0.3])
+    sim = ws.Simulator(robot, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10,
+                       preconditioner=preconditioner, preconditioner_product=product,
+                       preconditioner_storage="float64")
+    s, m = sim.solver, sim.model
+    s.prepare(sim.dt)
+    q = wp.array(eq.positions.astype(m.np_dtype), dtype=m.vec3, device=m.device)
+    v = wp.array(np.tile([0.0, -0.02, 0.01], (robot.num_nodes, 1)).astype(m.np_dtype), dtype=m.vec3, device=m.device)
+    sim.control.tensions.assign(np.array([0.1], dtype=m.np_dtype))
+    s.assemble(q, v, q, sim.control.tensions, sim.dt, first=True)
+    return s, m
+
+
+def dense_preconditioner(solver):
+    P = solver.preconditioner
+    N = solver.model.num_nodes
+    M = np.zeros((3 * N, 3 * N))
+    if P.name == "block-jacobi":
+        for i, blk in enumerate(P.inv.numpy()):
+            M[3 * i:3 * i + 3, 3 * i:3 * i + 3] = blk
+        return M
+    R = np.zeros_like(M)
+    for i, blk in enumerate(P.R.numpy()):
+        R[3 * i:3 * i + 3, 3 * i:3 * i + 3] = blk
+    return R @ P.dense().astype(np.float64) @ R.T
+
+
+@pytest.mark.parametrize("preconditioner,product", [("block-jacobi", "gemv"), ("rotated-rest-inverse", "gemv"),
+                                                    ("rotated-rest-inverse", "packed"),
+                                                    ("rotated-rest-inverse", "gemm")])
+def test_fused_cg_follows_textbook_pcg(device, preconditioner, product):
+    s, m = bent_solver(device, preconditioner, product)
+    A = s._scipy_matrix().tocsr()
+    b = s.rhs.numpy().ravel().astype(np.float64)
+    x0 = np.random.default_rng(3).normal(scale=1e-4, size=b.size)
+    x0[np.repeat(m.fixed.numpy() != 0, 3)] = 0.0
+    ref, k_ref = textbook_pcg(A, b, dense_preconditioner(s), x0, s.tol)
+    x = wp.array(x0.reshape(-1, 3), dtype=m.vec3, device=m.device)
+    its, unconverged, rel = FusedCG(s, s.tol, 1000).solve(s.rhs, x)
+    assert unconverged == 0 and rel <= s.tol
+    assert abs(its - k_ref) <= 1, (its, k_ref)
+    got = x.numpy().ravel()
+    assert np.linalg.norm(A @ got - b) <= s.tol * np.linalg.norm(b) * (1 + 1e-6)
+    assert np.linalg.norm(got - ref) <= 1e-8 * np.linalg.norm(ref)
+    assert k_ref > (2 if preconditioner != "block-jacobi" else 20)  # the solve is not trivial
+
+
+def test_fused_cg_stops_each_robot_on_its_own_test_and_caps_iterations(device):
+    """A robot with a zero right-hand side converges at once and stays at zero while the others
+    iterate; with max_iterations the solve stops there and counts the robots left."""
+    youngs = [2e5, 3e5, 6e5]
+    joined, layout = batch([beam(E) for E in youngs])
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10)
+    s, m = sim.solver, sim.model
+    s.prepare(sim.dt)
+    s.assemble(sim.state.q, sim.state.v, sim.state.q, sim.control.tensions, sim.dt, first=True)
+    b = s.rhs.numpy()
+    b[layout.nodes(1)] = 0.0
+    rhs = wp.array(b, dtype=m.vec3, device=m.device)
+    x = wp.zeros_like(rhs)
+    its, unconverged, _ = FusedCG(s, s.tol, 1000).solve(rhs, x)
+    assert unconverged == 0 and its > 3
+    got = x.numpy()
+    assert np.all(got[layout.nodes(1)] == 0.0)
+    A = s._scipy_matrix().tocsr()
+    for k in (0, 2):
+        nodes = layout.nodes(k)
+        idx = np.arange(3 * nodes.start, 3 * nodes.stop)
+        r = (A @ got.ravel() - b.ravel())[idx]
+        assert np.linalg.norm(r) <= s.tol * np.linalg.norm(b.ravel()[idx]) * (1 + 1e-6)
+    # at the rest shape the inverse (built from robot 0's material) is exact for robot 0: it stops
+    # after one iteration, robot 1 at once, robot 2 (another Young's modulus) is cut at 3
+    x.zero_()
+    cg = FusedCG(s, s.tol, 3)
+    its, unconverged, rel = cg.solve(rhs, x)
+    assert its == 3 and unconverged == 1 and rel > s.tol
+    assert cg.F.numpy()[:3].tolist() == [1, 1, 0]
+
+
+def test_mixed_batch_with_fused_cg_matches_runs_alone(device):
+    """Robots of different meshes (block Jacobi, per-robot scalars) each follow their run alone."""
+    robots = [beam(cells=(8, 2, 2)), beam(4e5, cells=(6, 1, 2), length=0.04)]
+    tensions = [[0.1], [0.05]]
+    alone = [ws.Simulator(r, dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
+             for r, u in zip(robots, tensions)]
+    joined, layout = batch(robots)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-12)
+    tr = sim.run(0.1, tensions=layout.join(tensions))
+    assert sim.solver.preconditioner.name == "block-jacobi"
+    for a, part in zip(alone, layout.split(tr, robots)):
+        d = np.abs(a.positions[-1] - a.positions[0]).max()
+        assert np.abs(part.positions[-1] - a.positions[-1]).max() <= 1e-8 * d
+
+
+def test_configure_solver_keeps_the_state_and_rebuilds_the_solver():
+    sim = ws.Simulator(beam(), dt=0.01, linear_solver="warp-cg", tol=1e-11)
+    sim.run(0.03, tensions=[0.05])
+    q = sim.positions()
+    old = sim.solver
+    sim.configure_solver(linear_solver="fused-cg", preconditioner="block-jacobi")
+    assert sim.solver is not old and sim.solver.linear_solver == "fused-cg" and sim.solver.tol == 1e-11
+    np.testing.assert_array_equal(sim.positions(), q)
+    sim.step([0.05])
+    assert sim.solver.preconditioner.name == "block-jacobi" and sim.solver.total_iterations > 0

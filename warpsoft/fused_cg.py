@@ -1,0 +1,126 @@
+"""Preconditioned CG in three kernel launches per iteration (`linear_solver="fused-cg"`).
+
+warp.optim.linear's CG (`linear_solver="warp-cg"`) is general: a matrix product, a
+preconditioner product, two dot products with their reductions and the vector updates are
+separate launches, about 7 per iteration with block Jacobi and 10 with the rotated rest
+inverse (scripts/count_launches.py). On a GPU, for the few thousand DOFs of a soft robot,
+those launches cost more than the bytes they move (BENCHMARKS.md). This solver fuses them,
+knowing the step matrix (the BSR of ImplicitEuler) and the preconditioner
+(warpsoft.preconditioner):
+
+- Chronopoulos-Gear CG: both dot products of an iteration come from one pass, so an
+  iteration has a single reduction phase (kernels/cg.py gives the recurrences);
+- the preconditioner's rotations are folded into the vector kernels: u_i = R_i y_i is formed
+  where it is read, R^T r where r is updated; block Jacobi's D^{-1} r likewise, with no
+  product kernel at all;
+- per robot of a batch: its own scalars and stopping test (robots never couple), the
+  test and the scalar bookkeeping taken by one thread of the product kernel;
+- the loop is `wp.capture_while` on a device flag, so a step captured in a CUDA graph
+  iterates on the device alone; outside a capture the host reads the flag each iteration.
+
+In exact arithmetic the iterates are those of preconditioned CG (same A, same M, same
+x_0); the stopping test is ||r_k|| <= tol ||b|| per robot, as warp-cg's.
+"""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from kernels.cg import BB, LAYOUT_INTERLEAVED, NUM_SCALARS, RR_LAST, cg_kernels
+
+from .errors import ModelError
+
+
+class FusedCG:
+    """CG for A dv = rhs of one ImplicitEuler, preconditioned by its `preconditioner`.
+
+    Args:
+        solver: the ImplicitEuler (its model's BSR matrix A and its preconditioner).
+        tol: relative residual tolerance, per robot (||b - A x|| <= tol ||b||).
+        max_iterations: iteration cap of one solve.
+        block_dim: threads per block of the per-node kernels on CUDA (their dot products are
+            summed per block first); the cpu device runs blocks of one thread.
+    """
+
+    def __init__(self, solver, tol, max_iterations, block_dim=256):
+        m = self.model = solver.model
+        self.P = solver.preconditioner
+        if self.P is None:
+            raise ModelError("FusedCG needs the solver's preconditioner: call ImplicitEuler.prepare(h) first")
+        self.tol = float(tol)
+        self.max_iterations = int(max_iterations)
+        dev, N = m.device, m.num_nodes
+        self.block_dim = 1 if dev.is_cpu else int(block_dim)
+        self.blocks = -(-N // self.block_dim)
+        offs = m.batch_dof_offsets
+        node_offsets = np.array([0, N]) if offs is None else np.asarray(offs) // 3
+        self.num_robots = len(node_offsets) - 1
+        robot = np.repeat(np.arange(self.num_robots), np.diff(node_offsets))
+        self.node_robot = wp.array(robot.astype(np.int32), dtype=wp.int32, device=dev)
+        self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
+        layout = self.P.fused_layout
+        RB = self.P.kernels["vecRB"]._length_ if layout == LAYOUT_INTERLEAVED else 1
+        self.kernels = cg_kernels(m.scalar, layout, RB)
+        z = lambda: wp.zeros(N, dtype=m.vec3, device=dev)
+        self.r, self.w, self.p, self.s = z(), z(), z(), z()
+        self.S = wp.zeros((self.num_robots, NUM_SCALARS), dtype=m.scalar, device=dev)
+        self.F = wp.zeros(self.num_robots + 2, dtype=wp.int32, device=dev)
+        self.condition = wp.zeros(1, dtype=wp.int32, device=dev)
+        empty_s = wp.zeros(1, dtype=m.scalar, device=dev)
+        empty_v = wp.zeros(1, dtype=m.vec3, device=dev)
+        self.PA = self.P.fused_PA
+        self.Y = self.r if self.P.fused_Y is None else self.P.fused_Y
+        # the product's output (zeroed where it accumulates) and input, in the preconditioner's layout
+        self.y = getattr(self.P, "t2", empty_v)
+        self.inp_flat = getattr(self.P, "t1_flat", empty_s)
+        self.inp_nodes = getattr(self.P, "gemm_in", empty_v)
+        self.nodes_per_robot = getattr(self.P, "robot_nodes", N)
+        self.groups = getattr(self.P, "groups", 1)
+
+    def _launch_nodes(self, name, inputs):
+        wp.launch(self.kernels[name], (self.blocks, self.block_dim), block_dim=self.block_dim,
+                  device=self.model.device, inputs=inputs)
+
+    def _precondition(self):
+        """The product (or nothing, block Jacobi) and the robots' step (kernels/cg.py robot_step)."""
+        m = self.model
+        if not self.P.fused_product(self.S, self.F, self.tol ** 2):
+            wp.launch(self.kernels["cg_robot_step"], self.num_robots, device=m.device,
+                      inputs=[self.S, self.F, m.scalar(self.tol ** 2), self.num_robots])
+
+    def _matvec(self):
+        A = self.model.A
+        self._launch_nodes("cg_matvec", [A.offsets, A.columns, A.values, self.PA, self.Y, self.r, self.w,
+                                         self.node_robot, self.S, self.F, self.condition,
+                                         self.max_iterations, self.num_robots, self.model.num_nodes])
+
+    def _iteration(self, x):
+        N = self.model.num_nodes
+        self._launch_nodes("cg_update", [self.PA, self.Y, self.w, x, self.r, self.p, self.s, self.y,
+                                         self.node_robot, self.robot_start, self.S, self.F, self.nodes_per_robot,
+                                         self.groups, N, self.inp_flat, self.inp_nodes])
+        self._precondition()
+        self._matvec()
+
+    def solve(self, b, x, counts=None):
+        """Solve A x = b in place from the initial guess x (device arrays of vec3, one per node).
+
+        Launches device work only. With `counts` (an int64 device array of 2), adds the
+        iterations and the robots left above the tolerance there and returns None; without,
+        synchronises and returns (iterations, robots not converged, the largest relative residual)."""
+        m = self.model
+        A, N = m.A, m.num_nodes
+        wp.launch(self.kernels["cg_reset"], self.num_robots, device=m.device, inputs=[self.S, self.F, self.num_robots])
+        self._launch_nodes("cg_init", [A.offsets, A.columns, A.values, b, x, self.PA, self.r, self.y,
+                                       self.node_robot, self.S, self.nodes_per_robot, self.groups, N,
+                                       self.inp_flat, self.inp_nodes])
+        self._precondition()
+        self._matvec()
+        wp.capture_while(self.condition, self._iteration, x=x)
+        if counts is not None:
+            wp.launch(self.kernels["cg_count"], self.num_robots, device=m.device,
+                      inputs=[self.F, self.num_robots, counts])
+            return None
+        F, S = self.F.numpy(), self.S.numpy()
+        rel = np.sqrt(S[:, RR_LAST] / np.where(S[:, BB] > 0, S[:, BB], 1.0))
+        return int(F[-1]), int(np.count_nonzero(F[:-2] == 0)), float(rel.max())
