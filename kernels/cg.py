@@ -24,7 +24,9 @@ threads: a block that lies within one robot sums its dot products in shared memo
 Scalars of robot b, S[b, :]: GAMMA, DELTA, GAMMA_OLD, ALPHA_OLD (0 before the first
 iteration), ALPHA_NEW, RR (r.r, being summed), BB (b.b), RR_LAST (r.r at the last test).
 Integers F: F[b] = 1 once robot b converged,
-F[B] = robots still running (counted by robot_step), F[B+1] = iterations done.
+F[B] = robots still running (counted by robot_step), F[B+1] = iterations done, F[B+2] = robots
+running at the test before. An iteration after which every robot has converged changes nothing
+and is not counted, so a loop body may hold several iterations between two tests of its condition.
 """
 
 import functools
@@ -107,19 +109,18 @@ def cg_kernels(scalar, layout, robots_per_group):
         if wp.static(layout == LAYOUT_NODES):
             inp_nodes[p] = wp.transpose(R) * r
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def cg_reset(S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), num_robots: int):
-        # one thread per robot: zero its scalars and flag; F[B] = 0, F[B+1] = -1 (the prologue's
-        # cg_matvec counts to 0)
+        # one thread per robot: zero its scalars and flag, and the counters
         b = wp.tid()
         for c in range(NUM_SCALARS):
             S[b, c] = scalar(0.0)
         F[b] = 0
         if b == 0:
-            F[num_robots] = 0
-            F[num_robots + 1] = -1
+            for c in range(3):
+                F[num_robots + c] = 0
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def cg_init(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33),
                 rhs: wp.array(dtype=vec3), x: wp.array(dtype=vec3), PA: wp.array(dtype=mat33),
                 r: wp.array(dtype=vec3), y: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
@@ -145,14 +146,15 @@ def cg_kernels(scalar, layout, robots_per_group):
         robot_add(S, b, BB, uniform, bb, lane)
         robot_add(S, b, RR, uniform, rr, lane)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def cg_update(PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
                   x: wp.array(dtype=vec3), r: wp.array(dtype=vec3), pv: wp.array(dtype=vec3),
                   sv: wp.array(dtype=vec3), y: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
                   robot_start: wp.array(dtype=wp.int32), S: wp.array2d(dtype=scalar),
-                  F: wp.array(dtype=wp.int32), nodes_per_robot: int, groups: int, num_nodes: int,
-                  inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
-        # the recurrences of one iteration (one thread per node; a converged robot stays as it is)
+                  F: wp.array(dtype=wp.int32), max_iterations: int, num_robots: int, nodes_per_robot: int,
+                  groups: int, num_nodes: int, inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
+        # the recurrences of one iteration (one thread per node; a converged robot, or any robot once
+        # max_iterations are done, stays as it is)
         blk, lane = wp.tid()
         p = blk * wp.block_dim() + lane
         b, uniform = block_robot(node_robot, blk, num_nodes)
@@ -161,7 +163,7 @@ def cg_kernels(scalar, layout, robots_per_group):
             b = node_robot[p]
             u = PA[p] * Y[p]
             rp = r[p]
-            if F[b] == 0:
+            if F[b] == 0 and F[num_robots + 1] < max_iterations:
                 g = S[b, GAMMA]
                 d = S[b, DELTA]
                 ao = S[b, ALPHA_OLD]
@@ -186,20 +188,20 @@ def cg_kernels(scalar, layout, robots_per_group):
             write_input(p, PA[p], rp, nodes_per_robot, groups, inp_flat, inp_nodes)
         robot_add(S, b, RR, uniform, rr, lane)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def cg_robot_step(S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), tol_sq: scalar, num_robots: int):
         # robot_step for preconditioners whose product does not take it (one thread per robot)
         robot_step(wp.tid(), S, F, tol_sq, num_robots)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def cg_matvec(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                   values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
                   r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
                   S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
                   max_iterations: int,
                   num_robots: int, num_nodes: int):
-        # w = A u (u = PA Y), gamma = r.u, delta = w.u; thread 0 counts the iteration and sets the
-        # loop condition (robots still running and iterations left)
+        # w = A u (u = PA Y), gamma = r.u, delta = w.u; thread 0 counts the iteration (if a robot was
+        # running before it) and sets the loop condition (robots still running and iterations left)
         blk, lane = wp.tid()
         p = blk * wp.block_dim() + lane
         b, uniform = block_robot(node_robot, blk, num_nodes)
@@ -218,13 +220,16 @@ def cg_kernels(scalar, layout, robots_per_group):
         robot_add(S, b, GAMMA, uniform, ru, lane)
         robot_add(S, b, DELTA, uniform, wu, lane)
         if p == 0:
-            it = F[num_robots + 1] + 1
+            it = F[num_robots + 1]
+            if F[num_robots + 2] > 0:
+                it = wp.min(it + 1, max_iterations)
             F[num_robots + 1] = it
             running = F[num_robots]
+            F[num_robots + 2] = running
             F[num_robots] = 0
             cond[0] = wp.where(running > 0 and it < max_iterations, 1, 0)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def cg_count(F: wp.array(dtype=wp.int32), num_robots: int, counts: wp.array(dtype=wp.int64)):
         # after a solve (one thread per robot): counts[0] += iterations, counts[1] += robots not converged
         b = wp.tid()

@@ -101,7 +101,7 @@ def fem_kernels(scalar):
             return -vec3(Bm[0, 0] + Bm[1, 0] + Bm[2, 0], Bm[0, 1] + Bm[1, 1] + Bm[2, 1], Bm[0, 2] + Bm[1, 2] + Bm[2, 2])
         return vec3(Bm[j - 1, 0], Bm[j - 1, 1], Bm[j - 1, 2])
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def corotated_forces(
         x: wp.array(dtype=vec3),
         w: wp.array(dtype=vec3),
@@ -154,7 +154,7 @@ def fem_kernels(scalar):
                     K0 = V * (m * wp.dot(gj, gk) * wp.identity(3, scalar) + m * wp.outer(gk, gj) + l * wp.outer(gj, gk))
                     wp.atomic_add(blocks, block_index[e, j * 4 + k], k_scale * (R * K0 * wp.transpose(R)))
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def tangent_blocks(
         x: wp.array(dtype=vec3),
         tets: wp.array2d(dtype=wp.int32),
@@ -202,12 +202,12 @@ def fem_kernels(scalar):
                         blk[a, b] = col[a]
                     wp.atomic_add(blocks, block_index[e, j * 4 + k], blk)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def set_scaled(src: wp.array(dtype=mat33), c: scalar, dst: wp.array(dtype=mat33)):
         i = wp.tid()
         dst[i] = c * src[i]
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def project_fixed_blocks(
         block_row: wp.array(dtype=wp.int32),
         block_col: wp.array(dtype=wp.int32),
@@ -224,12 +224,12 @@ def fem_kernels(scalar):
             else:
                 blocks[b] = mat33()
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def lumped_mass_times(mass: wp.array(dtype=scalar), v: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
         i = wp.tid()
         out[i] = mass[i] * v[i]
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def step_rhs(
         f_el: wp.array(dtype=vec3),
         f_ext: wp.array(dtype=vec3),
@@ -249,7 +249,7 @@ def fem_kernels(scalar):
         else:
             rhs[i] = h * (f_el[i] + f_ext[i] + f_cable[i] - alpha * Mv[i] - Kw[i]) - (Mv[i] - Mv_n[i])
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def damping_work_vector(
         v: wp.array(dtype=vec3),
         q_n: wp.array(dtype=vec3),
@@ -262,7 +262,7 @@ def fem_kernels(scalar):
         i = wp.tid()
         out[i] = beta * v[i] + (q_n[i] + h * v[i] - y[i])
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def update_state(
         v_k: wp.array(dtype=vec3),
         dv: wp.array(dtype=vec3),
@@ -279,7 +279,7 @@ def fem_kernels(scalar):
         v_out[i] = vi
         q_out[i] = q_n[i] + h * vi
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def check_finite(v: wp.array(dtype=vec3), limit: scalar, step: wp.array(dtype=wp.int32),
                      flag: wp.array(dtype=wp.int32)):
         """flag[0] <- the first step (the device step counter step[0]) at which a velocity is NaN
@@ -289,7 +289,7 @@ def fem_kernels(scalar):
         if not (s <= limit):
             wp.atomic_min(flag, 0, step[0])
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def advance_step(step: wp.array(dtype=wp.int32)):
         step[0] = step[0] + 1
 

@@ -32,7 +32,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
     RB = int(robots_per_thread)
     robot_step = robot_step_func(scalar)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def accumulate_rotations(tets: wp.array2d(dtype=wp.int32), weight: wp.array(dtype=scalar),
                              rot: wp.array(dtype=mat33), acc: wp.array(dtype=mat33)):
         # one thread per tetrahedron: acc_i += w_e R_e for its four nodes (w_e: volume / mean volume)
@@ -41,7 +41,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         for j in range(4):
             wp.atomic_add(acc, tets[e, j], w)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def nodal_rotations(acc: wp.array(dtype=mat33), iterations: int, out: wp.array(dtype=mat33)):
         # one thread per node: R_i = polar factor of sum_e V_e R_e
         i = wp.tid()
@@ -57,7 +57,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
             return rx
         return rx + beta * y[p]
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def rotate_transpose(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), nodes_per_robot: int,
                          groups: int, out: wp.array(dtype=scalar)):
         # one thread per node p of the batch (robot b, node a): y = R_p^T x_p, stored DOF-major,
@@ -74,20 +74,20 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         for c in range(3):
             out[((3 * a + c) * groups + g) * RB + k] = y[c]
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def rotate_transpose_nodes(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
         # out_i = R_i^T x_i (one thread per node; the gemm product's input, robot-major)
         i = wp.tid()
         out[i] = wp.transpose(R[i]) * x[i]
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def rotate_axpby(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), y: wp.array(dtype=vec3),
                      alpha: scalar, beta: scalar, z: wp.array(dtype=vec3)):
         # z_i = alpha R_i x_i + beta y_i
         i = wp.tid()
         z[i] = rotated_axpby(R[i], x[i], alpha, beta, y, i)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=vecRB), n: int, chunk: int,
                     groups: int, num_robots: int, out: wp.array(dtype=scalar), cg_S: wp.array2d(dtype=scalar),
                     cg_F: wp.array(dtype=wp.int32), cg_tol_sq: scalar, cg_step: int):
@@ -127,7 +127,7 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
     vecRB = wp.types.vector(RB, scalar)
     robot_step = robot_step_func(scalar)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def packed_symmetric_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
                                block_col: wp.array(dtype=wp.int32), x: wp.array(dtype=vecRB), n: int,
                                groups: int, num_robots: int, out: wp.array(dtype=scalar),
@@ -174,7 +174,7 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k):
     load of a tile of P serves tile_n robots from shared memory."""
     TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
 
-    @wp.kernel
+    @wp.kernel(module="unique")
     def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
                   C: wp.array2d(dtype=scalar)):
         i, j = wp.tid()
@@ -188,14 +188,14 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k):
     return tile_gemm
 
 
-@wp.kernel
+@wp.kernel(module="unique")
 def invert_diagonal_blocks(values: wp.array(dtype=Any), diag: wp.array(dtype=wp.int32), out: wp.array(dtype=Any)):
     """Block Jacobi: out_i = inverse of the diagonal block values[diag[i]] (one thread per node)."""
     i = wp.tid()
     out[i] = wp.inverse(values[diag[i]])
 
 
-@wp.kernel
+@wp.kernel(module="unique")
 def count_solve(its: wp.array(dtype=int), r_norm_sq: wp.array(dtype=Any), atol_sq: wp.array(dtype=Any),
                 counts: wp.array(dtype=wp.int64)):
     """After a device-side CG solve (one thread per robot): counts[0] += its iterations,

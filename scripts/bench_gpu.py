@@ -118,25 +118,26 @@ def robot_for(key):
     return generated_trunk(resolution=res)
 
 
-def variants(device, dofs, dense_max_dofs, solvers):
-    """(linear solver, preconditioner, dense product, graph) compared for one robot: on the CPU its
+def variants(device, dofs, dense_max_dofs, solvers, unrolls=(1,)):
+    """(linear solver, preconditioner, dense product, graph, unroll) compared for one robot: on the CPU its
     default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
     robot is small enough, the rotated rest inverse, each replayed as a graph or launched from
     Python, and the rotated rest inverse's packed (upper-triangle) product in a graph; fused-cg
-    with each of them in a graph."""
+    with each of them in a graph, for each of `unrolls` (iterations per loop test)."""
     if wp.get_device(device).is_cpu:
-        return [("scipy-lagged-lu", "-", "-", False)]
+        return [("scipy-lagged-lu", "-", "-", False, 1)]
     dense = dofs <= dense_max_dofs
     out = []
     if "warp-cg" in solvers:
-        out += [("warp-cg", "block-jacobi", "-", g) for g in (False, True)]
+        out += [("warp-cg", "block-jacobi", "-", g, 1) for g in (False, True)]
         if dense:
-            out += [("warp-cg", "rotated-rest-inverse", "gemv", g) for g in (False, True)]
-            out += [("warp-cg", "rotated-rest-inverse", "packed", True)]
+            out += [("warp-cg", "rotated-rest-inverse", "gemv", g, 1) for g in (False, True)]
+            out += [("warp-cg", "rotated-rest-inverse", "packed", True, 1)]
     if "fused-cg" in solvers:
-        out += [("fused-cg", "block-jacobi", "-", True)]
-        if dense:
-            out += [("fused-cg", "rotated-rest-inverse", p, True) for p in ("gemv", "packed")]
+        for k in unrolls:
+            out += [("fused-cg", "block-jacobi", "-", True, k)]
+            if dense:
+                out += [("fused-cg", "rotated-rest-inverse", p, True, k) for p in ("gemv", "packed")]
     return out
 
 
@@ -154,6 +155,9 @@ def main(argv=None):
                     help="the batches' dense preconditioner products compared on CUDA")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
                     help="the CG implementations compared on CUDA")
+    ap.add_argument("--unroll", type=int, nargs="*", default=[1, 4],
+                    help="fused-cg: iterations per test of the device loop's condition, compared (single robot); "
+                         "the batches use the first")
     ap.add_argument("--max-iterations", type=int, default=20000,
                     help="CG iteration cap per solve (a solve that reaches it is counted as unconverged)")
     ap.add_argument("--json", default=None, help="write every row here too")
@@ -165,31 +169,35 @@ def main(argv=None):
     rows = []
     print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), warp {wp.__version__}, CG tol {a.tol:g}, "
           f"median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""), flush=True)
-    print("| trunk | nodes | tets | dtype | solver | preconditioner | product | graph | ms/step | CG it/step "
+    print("| trunk | nodes | tets | dtype | solver | preconditioner | product | graph | unroll | ms/step | CG it/step "
           "| unconverged | ms per CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for solver, pre, product, graph in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs, a.solvers):
+            for solver, pre, product, graph, unroll in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs,
+                                                                a.solvers, a.unroll):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
-                    preconditioner_product=product if product != "-" else "auto")
+                    preconditioner_product=product if product != "-" else "auto", cg_unroll=unroll)
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
-                got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph}")
+                got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "
+                                                   f"unroll={unroll}")
                 if got is None:
                     continue
                 ms, its, failed = got
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
-                           solver=solver, preconditioner=pre, product=product, graph=graph, ms_per_step=ms,
+                           solver=solver, preconditioner=pre, product=product, graph=graph, unroll=unroll,
+                           ms_per_step=ms,
                            cg_its_per_step=its, unconverged=failed,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
                 print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {product} | {graph} | "
+                      f"{unroll} | "
                       f"{ms:.3f} | {its:.1f} | {failed} | "
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
@@ -208,7 +216,7 @@ def main(argv=None):
                 # gemm: the stored inverse in the state's type (the tiled product needs one type)
                 configs = [(None, None, None)] if dev.is_cpu else [
                     (solver, p, dtype if p == "gemm" else "float32") for solver in a.solvers for p in a.products]
-                opts = {} if dev.is_cpu else dict(dense_max_dofs=a.dense_max_dofs)
+                opts = {} if dev.is_cpu else dict(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)

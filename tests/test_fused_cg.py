@@ -143,3 +143,25 @@ def test_configure_solver_keeps_the_state_and_rebuilds_the_solver():
     np.testing.assert_array_equal(sim.positions(), q)
     sim.step([0.05])
     assert sim.solver.preconditioner.name == "block-jacobi" and sim.solver.total_iterations > 0
+
+
+def test_unrolled_loop_gives_the_same_solve(device):
+    """Several iterations per test of the loop condition: the iterations past convergence change
+    nothing and are not counted, whichever robot converges first; the cap is kept exactly."""
+    joined, layout = batch([beam(E) for E in (2e5, 3e5, 6e5)])
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10)
+    s, m = sim.solver, sim.model
+    s.prepare(sim.dt)
+    sim.control.tensions.assign(np.array([0.1, 0.0, 0.2], dtype=m.np_dtype))
+    s.assemble(sim.state.q, sim.state.v, sim.state.q, sim.control.tensions, sim.dt, first=True)
+    out = {}
+    for unroll in (1, 4):
+        x = wp.zeros_like(s.rhs)
+        out[unroll] = FusedCG(s, s.tol, 1000, unroll=unroll).solve(s.rhs, x), x.numpy()
+        cap = out[1][0][0] - 2
+        capped = FusedCG(s, s.tol, cap, unroll=unroll).solve(s.rhs, wp.zeros_like(s.rhs))
+        assert capped[0] == cap and capped[1] >= 1 and capped[2] > s.tol, capped
+    assert out[1][0] == out[4][0] and out[1][0][0] % 4 != 0, out[1][0]  # the unrolled loop ran past convergence
+    np.testing.assert_array_equal(out[1][1], out[4][1])
+    with pytest.raises(ws.ModelError, match="unroll"):
+        FusedCG(s, s.tol, 10, unroll=0)

@@ -16,7 +16,9 @@ knowing the step matrix (the BSR of ImplicitEuler) and the preconditioner
 - per robot of a batch: its own scalars and stopping test (robots never couple), the
   test and the scalar bookkeeping taken by one thread of the product kernel;
 - the loop is `wp.capture_while` on a device flag, so a step captured in a CUDA graph
-  iterates on the device alone; outside a capture the host reads the flag each iteration.
+  iterates on the device alone; outside a capture the host reads the flag after each body.
+  A body may hold `unroll` iterations: a conditional graph node costs about as much as
+  several kernels, and iterations after convergence change nothing (kernels/cg.py).
 
 In exact arithmetic the iterates are those of preconditioned CG (same A, same M, same
 x_0); the stopping test is ||r_k|| <= tol ||b|| per robot, as warp-cg's.
@@ -40,15 +42,20 @@ class FusedCG:
         max_iterations: iteration cap of one solve.
         block_dim: threads per block of the per-node kernels on CUDA (their dot products are
             summed per block first); the cpu device runs blocks of one thread.
+        unroll: iterations per test of the loop condition (up to unroll - 1 iterations after
+            convergence are run as no-ops, and not counted).
     """
 
-    def __init__(self, solver, tol, max_iterations, block_dim=256):
+    def __init__(self, solver, tol, max_iterations, block_dim=256, unroll=1):
         m = self.model = solver.model
         self.P = solver.preconditioner
         if self.P is None:
             raise ModelError("FusedCG needs the solver's preconditioner: call ImplicitEuler.prepare(h) first")
         self.tol = float(tol)
         self.max_iterations = int(max_iterations)
+        self.unroll = int(unroll)
+        if self.unroll < 1:
+            raise ModelError(f"FusedCG: unroll must be >= 1 iterations per test; got {unroll}")
         dev, N = m.device, m.num_nodes
         self.block_dim = 1 if dev.is_cpu else int(block_dim)
         self.blocks = -(-N // self.block_dim)
@@ -64,7 +71,7 @@ class FusedCG:
         z = lambda: wp.zeros(N, dtype=m.vec3, device=dev)
         self.r, self.w, self.p, self.s = z(), z(), z(), z()
         self.S = wp.zeros((self.num_robots, NUM_SCALARS), dtype=m.scalar, device=dev)
-        self.F = wp.zeros(self.num_robots + 2, dtype=wp.int32, device=dev)
+        self.F = wp.zeros(self.num_robots + 3, dtype=wp.int32, device=dev)
         self.condition = wp.zeros(1, dtype=wp.int32, device=dev)
         empty_s = wp.zeros(1, dtype=m.scalar, device=dev)
         empty_v = wp.zeros(1, dtype=m.vec3, device=dev)
@@ -94,13 +101,15 @@ class FusedCG:
                                          self.node_robot, self.S, self.F, self.condition,
                                          self.max_iterations, self.num_robots, self.model.num_nodes])
 
-    def _iteration(self, x):
+    def _iterations(self, x):
         N = self.model.num_nodes
-        self._launch_nodes("cg_update", [self.PA, self.Y, self.w, x, self.r, self.p, self.s, self.y,
-                                         self.node_robot, self.robot_start, self.S, self.F, self.nodes_per_robot,
-                                         self.groups, N, self.inp_flat, self.inp_nodes])
-        self._precondition()
-        self._matvec()
+        for _ in range(self.unroll):
+            self._launch_nodes("cg_update", [self.PA, self.Y, self.w, x, self.r, self.p, self.s, self.y,
+                                             self.node_robot, self.robot_start, self.S, self.F, self.max_iterations,
+                                             self.num_robots, self.nodes_per_robot, self.groups, N, self.inp_flat,
+                                             self.inp_nodes])
+            self._precondition()
+            self._matvec()
 
     def solve(self, b, x, counts=None):
         """Solve A x = b in place from the initial guess x (device arrays of vec3, one per node).
@@ -116,11 +125,12 @@ class FusedCG:
                                        self.inp_flat, self.inp_nodes])
         self._precondition()
         self._matvec()
-        wp.capture_while(self.condition, self._iteration, x=x)
+        wp.capture_while(self.condition, self._iterations, x=x)
         if counts is not None:
             wp.launch(self.kernels["cg_count"], self.num_robots, device=m.device,
                       inputs=[self.F, self.num_robots, counts])
             return None
         F, S = self.F.numpy(), self.S.numpy()
         rel = np.sqrt(S[:, RR_LAST] / np.where(S[:, BB] > 0, S[:, BB], 1.0))
-        return int(F[-1]), int(np.count_nonzero(F[:-2] == 0)), float(rel.max())
+        B = self.num_robots
+        return int(F[B + 1]), int(np.count_nonzero(F[:B] == 0)), float(rel.max())

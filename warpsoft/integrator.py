@@ -84,11 +84,13 @@ class ImplicitEuler:
             warpsoft.preconditioner.DENSE_PRODUCTS ("auto", "gemv", "packed": half the bytes,
             "gemm": a tiled matrix-matrix product over the robots of a batch; see
             warpsoft.preconditioner.RotatedRestInverse).
+        cg_unroll: of "fused-cg", CG iterations per test of its device loop's condition
+            (warpsoft.fused_cg.FusedCG).
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
-                 dense_max_dofs=12000, preconditioner_product="auto"):
+                 dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=1):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -123,6 +125,7 @@ class ImplicitEuler:
         self.preconditioner = None  # built by prepare(h) for warp-cg
         self._cg = {}  # check_every -> warp.optim.linear.CG functor
         self._fused = None  # the FusedCG of "fused-cg", built with the preconditioner
+        self.cg_unroll = int(cg_unroll)
         self.consistent_mass = bool(np.any(m.M.values.numpy().reshape(-1, 9)[m.block_row.numpy() != m.block_col.numpy()]))
         self.last_iterations = 0
         self._host_iterations = 0
@@ -285,7 +288,7 @@ class ImplicitEuler:
         if self._fused is None:
             from .fused_cg import FusedCG
 
-            self._fused = FusedCG(self, self.tol, self.max_iterations)
+            self._fused = FusedCG(self, self.tol, self.max_iterations, unroll=self.cg_unroll)
         b = self.rhs if b is None else b
         x = self.dv if x is None else x
         if device_side:
