@@ -4,7 +4,11 @@ The trunk (the shared SoftRobots mesh if found, else the generated one with
 preset "softrobots") is started at its static equilibrium and pulled by cable 0
 for `--steps` implicit steps, on the CPU (scipy sparse LU, exact) and on CUDA
 (each of `--solvers` at a tight tolerance), in float64 and float32. Prints the relative
-difference of the final positions: targets 1e-9 (float64) and 1e-4 (float32).
+difference of the final positions: targets 1e-9 (float64) and 1e-4 (float32). Against the
+float64 LU reference a float32 run also carries float32's own error (on the CPU with an exact LU
+of the float32 matrix, 2.6e-4 after 100 steps on the SoftRobots trunk: the step matrix's
+condition number, 2e6-6e6, times float32's rounding of it), so with `--same-on-cpu` the same
+solver, dtype and tolerance also run on the CPU and the device is compared with that too.
 
     python scripts/check_cuda.py [--steps 100] [--tol64 1e-14] [--tol32 1e-6] [--solvers warp-cg fused-cg]
 """
@@ -28,6 +32,8 @@ def main(argv=None):
     ap.add_argument("--tol32", type=float, default=1e-6)
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"])
     ap.add_argument("--device", default="cuda:0", help="the device compared with the CPU reference")
+    ap.add_argument("--same-on-cpu", action="store_true",
+                    help="also run each solver and dtype on the CPU and compare the device with it")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     robot = shared_trunk() if (SHARED / "trunk.vtk").exists() else generated_trunk("softrobots")
@@ -49,8 +55,8 @@ def main(argv=None):
     print(f"trunk: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets; {a.steps} steps from the equilibrium, "
           f"cable 0 at 0.3 N; CPU reference (scipy LU) {t_ref:.1f} s; device {wp.get_device(a.device).name}")
     print("| solver | dtype | CG tol | rel. diff. positions | rel. diff. displacement | target | pass | CG it/step "
-          "| unconverged | wall [s] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
+          "| unconverged | wall [s] | rel. diff. to the same run on the CPU |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     rows = []
     for solver, (dtype, tol, target) in [(s, c) for c in (("float64", a.tol64, 1e-9), ("float32", a.tol32, 1e-4))
                                          for s in a.solvers]:
@@ -60,10 +66,13 @@ def main(argv=None):
         r = dict(solver=solver, dtype=dtype, tol=tol, rel_positions=rel, rel_displacement=rel_d, target=target,
                  passed=rel <= target, wall_s=t, cg_iterations_per_step=info["linear_iterations"] / a.steps,
                  unconverged=info["unconverged_solves"])
+        if a.same_on_cpu:
+            q_cpu = run("cpu", dtype, solver, tol)[0]
+            r["rel_positions_to_cpu"] = float(np.linalg.norm(q - q_cpu) / np.linalg.norm(q_cpu))
         rows.append(r)
         print(f"| {solver} | {r['dtype']} | {r['tol']:.0e} | {r['rel_positions']:.2e} | {r['rel_displacement']:.2e} | "
               f"{r['target']:.0e} | {r['passed']} | {r['cg_iterations_per_step']:.0f} | {r['unconverged']} | "
-              f"{r['wall_s']:.1f} |", flush=True)
+              f"{r['wall_s']:.1f} | {r.get('rel_positions_to_cpu', float('nan')):.2e} |", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=2)

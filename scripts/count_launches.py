@@ -1,11 +1,12 @@
-"""Kernel launches per CG iteration of the device-side step (warp-cg), counted on the CPU device.
+"""Kernel launches per CG iteration of the device-side step (warp-cg and fused-cg), counted on the CPU device.
 
 The launch count of a step does not depend on the device: the same Python code records the
 same launches into a CUDA graph. One device-side step of the generated ~1k-tet trunk (from its
 static equilibrium, 0.05 N per cable) is run three times per preconditioner while every
 `wp.launch` and recorded `wp.Launch` is counted; launches per CG iteration = the difference of
 two counts over the difference of their iteration counts where those differ, and the
-launches / iterations ratio is printed beside.
+launches / iterations ratio is printed beside. fused-cg runs with one iteration per test of its
+loop (cg_unroll=1), so that every iteration is a counted one.
 
     python scripts/count_launches.py
 """
@@ -49,17 +50,17 @@ def main():
     robot = generated_trunk(resolution=(2, 8, 6))
     q = robot.equilibrium().positions
     u = np.full(robot.num_cables, 0.05)
-    print("| preconditioner | (CG iterations, launches) of 3 steps | launches per iteration |")
-    print("| --- | --- | --- |")
-    for pre in ("block-jacobi", "rotated-rest-inverse"):
-        sim = ws.Simulator(robot, dt=0.01, linear_solver="warp-cg", preconditioner=pre, tol=1e-6,
-                           initial_positions=q, graph=False)
+    print("| solver | preconditioner | (CG iterations, launches) of 3 steps | launches per iteration |")
+    print("| --- | --- | --- | --- |")
+    for solver, pre in [(s, p) for s in ("warp-cg", "fused-cg") for p in ("block-jacobi", "rotated-rest-inverse")]:
+        sim = ws.Simulator(robot, dt=0.01, linear_solver=solver, preconditioner=pre, tol=1e-6,
+                           initial_positions=q, graph=False, cg_unroll=1)
         for _ in range(2):
             sim.step(u)
         rows = [count_step(sim) for _ in range(3)]
         diffs = [(l1 - l0) / (i1 - i0) for (i0, l0), (i1, l1) in zip(rows, rows[1:]) if i1 != i0]
         per_it = f"{diffs[0]:.1f} (difference)" if diffs else f"{rows[0][1] / rows[0][0]:.1f} (ratio)"
-        print(f"| {pre} | {rows} | {per_it} |", flush=True)
+        print(f"| {solver} | {pre} | {rows} | {per_it} |", flush=True)
 
 
 if __name__ == "__main__":

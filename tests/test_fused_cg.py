@@ -154,14 +154,18 @@ def test_unrolled_loop_gives_the_same_solve(device):
     s.prepare(sim.dt)
     sim.control.tensions.assign(np.array([0.1, 0.0, 0.2], dtype=m.np_dtype))
     s.assemble(sim.state.q, sim.state.v, sim.state.q, sim.control.tensions, sim.dt, first=True)
-    out = {}
-    for unroll in (1, 4):
+    def solve(unroll, cap=1000):
         x = wp.zeros_like(s.rhs)
-        out[unroll] = FusedCG(s, s.tol, 1000, unroll=unroll).solve(s.rhs, x), x.numpy()
-        cap = out[1][0][0] - 2
-        capped = FusedCG(s, s.tol, cap, unroll=unroll).solve(s.rhs, wp.zeros_like(s.rhs))
-        assert capped[0] == cap and capped[1] >= 1 and capped[2] > s.tol, capped
-    assert out[1][0] == out[4][0] and out[1][0][0] % 4 != 0, out[1][0]  # the unrolled loop ran past convergence
-    np.testing.assert_array_equal(out[1][1], out[4][1])
+        return FusedCG(s, s.tol, cap, unroll=unroll).solve(s.rhs, x), x.numpy()
+
+    (its, unconverged, _), x1 = solve(1)
+    unroll = 4 if its % 4 else 3  # so that the unrolled loop runs past convergence
+    (its_u, unconverged_u, _), xu = solve(unroll)
+    assert its_u == its and unconverged == unconverged_u == 0
+    # equal up to the order of the GPU's floating-point atomics (bitwise on the cpu)
+    assert np.abs(xu - x1).max() <= 1e-12 * np.abs(x1).max()
+    for k in (1, unroll):
+        capped, _ = solve(k, cap=its - 2)
+        assert capped[0] == its - 2 and capped[1] >= 1 and capped[2] > s.tol, capped
     with pytest.raises(ws.ModelError, match="unroll"):
         FusedCG(s, s.tol, 10, unroll=0)

@@ -271,3 +271,5 @@ def test_gemm_product_needs_equal_types_and_auto_picks_it_for_large_batches():
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=3).product == "gemm"
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=4).product == "gemv"
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=1).product == "gemv"
+    single = ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg")
+    assert RotatedRestInverse(single.solver, single.dt).product == "packed"

@@ -22,13 +22,13 @@ on the CPU):
   `tol` like any CG solve.
 - "scipy-direct": a fresh sparse LU every solve (exact).
 - "scipy-cg": CG with a block-Jacobi preconditioner.
-- "warp-cg" (the CUDA default): warp.optim.linear CG, preconditioned by the
+- "warp-cg": warp.optim.linear CG, preconditioned by the
   rotated rest-shape inverse or block Jacobi (warpsoft.preconditioner); the
   whole step stays on the device. With `device_side=True` a step makes no host
   synchronisation at all (CG stops on a device-side test, iterations and
   unconverged solves are counted on the device), so it can be captured in a
   CUDA graph (Simulator(graph=...)).
-- "fused-cg": the same preconditioned CG in three kernel launches per iteration
+- "fused-cg" (the CUDA default): the same preconditioned CG in three kernel launches per iteration
   (warpsoft.fused_cg: Chronopoulos-Gear recurrences, the preconditioner's
   rotations folded into the vector kernels); device-side and capturable as warp-cg.
 Soft robots make M + h D + h^2 K stiffness-dominated (the SoftRobots trunk at
@@ -69,7 +69,7 @@ class ImplicitEuler:
         model: the device-side Model.
         newton_iterations: 1 = one linearised solve per step (SOFA); more =
             Newton iterations on the backward-Euler residual.
-        linear_solver: one of LINEAR_SOLVERS ("auto": scipy-lagged-lu on cpu, warp-cg on cuda).
+        linear_solver: one of LINEAR_SOLVERS ("auto": scipy-lagged-lu on cpu, fused-cg on cuda).
         refactor_iterations: with "scipy-lagged-lu", refactor when CG needs more.
         tol: relative residual tolerance of the iterative solve (default 1e-8
             in float64, 1e-5 in float32).
@@ -85,18 +85,18 @@ class ImplicitEuler:
             "gemm": a tiled matrix-matrix product over the robots of a batch; see
             warpsoft.preconditioner.RotatedRestInverse).
         cg_unroll: of "fused-cg", CG iterations per test of its device loop's condition
-            (warpsoft.fused_cg.FusedCG).
+            (warpsoft.fused_cg.FusedCG; 2: the fastest of 1, 2, 4 for the 1577-node trunk on an H100).
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
-                 dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=1):
+                 dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
             raise ModelError(f"linear_solver must be one of {LINEAR_SOLVERS}; got {linear_solver!r}")
         if linear_solver == "auto":
-            linear_solver = "scipy-lagged-lu" if model.device.is_cpu else "warp-cg"
+            linear_solver = "scipy-lagged-lu" if model.device.is_cpu else "fused-cg"
         if linear_solver.startswith("scipy") and not model.device.is_cpu:
             raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
         if int(newton_iterations) < 1:

@@ -113,7 +113,8 @@ class RotatedRestInverse:
             square, and each is read once for both of its products: half the bytes), "gemm" (a tiled
             matrix-matrix product P [x_1 ... x_B], one load of a tile serving `tile[1]` robots
             from shared memory; needs the state and storage types equal), or "auto" (gemm for
-            batches of at least `gemm_min_robots` robots where the types allow it).
+            batches of at least `gemm_min_robots` robots where the types allow it, packed for one
+            robot, gemv otherwise: the fastest of each case on an H100, BENCHMARKS.md).
         tile: (robots, DOFs, inner) of one thread block's tile in the gemm product
             [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric).
         packed_block: the block size of the packed product (its threads per block).
@@ -141,7 +142,10 @@ class RotatedRestInverse:
             raise ModelError(f"the gemm product needs the stored inverse in the state's type ({m.dtype}); "
                              f"got storage={storage!r}: pass storage={m.dtype!r} or product='gemv'")
         if product == "auto":
-            product = "gemm" if same_type and self.num_robots >= int(gemm_min_robots) else "gemv"
+            if same_type and self.num_robots >= int(gemm_min_robots):
+                product = "gemm"
+            else:
+                product = "packed" if self.num_robots == 1 else "gemv"
         self.product = product
         self.h = float(h)
         self.storage = storage
