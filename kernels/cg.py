@@ -15,7 +15,9 @@ An iteration is three kernels: `cg_update` (the recurrences, r.r, and the precon
 input R^T r), the preconditioner product (whose one thread per robot also takes the robot's
 convergence test and rolls its scalars over: `robot_step`), and `cg_matvec` (w = A u with
 u = PA Y read on the fly, PA Y being R y for the rotated rest inverse and D^{-1} r for block
-Jacobi, and the two dot products; its thread 0 sets the loop condition). Every robot of a
+Jacobi, and the two dot products; its thread 0 sets the loop condition), either one thread
+per node (block row, MATVEC_ROWS) or one thread per nonzero 3x3 block (MATVEC_BLOCKS: w summed by
+atomics, delta = sum over blocks of u_i . A_ij u_j, for more threads on small meshes). Every robot of a
 batch has its own scalars (row b of S) and stops on its own test (its flag F[b]); robots
 never couple. The per-node kernels run one thread per node in blocks of `wp.block_dim()`
 threads: a block that lies within one robot sums its dot products in shared memory first
@@ -43,6 +45,9 @@ LAYOUT_NONE = 0         # block Jacobi: u = D^{-1} r is read on the fly, no prod
 LAYOUT_INTERLEAVED = 1  # gemv / packed: DOF-major, the RB robots of a group interleaved (flat scalars)
 LAYOUT_NODES = 2        # gemm: one vec3 per node, robot-major (a B x n matrix)
 
+MATVEC_ROWS = "rows"      # cg_matvec: one thread per node
+MATVEC_BLOCKS = "blocks"  # cg_matvec_blocks: one thread per nonzero block
+
 
 @functools.lru_cache(maxsize=None)
 def robot_step_func(scalar):
@@ -68,9 +73,10 @@ def robot_step_func(scalar):
 
 
 @functools.lru_cache(maxsize=None)
-def cg_kernels(scalar, layout, robots_per_group):
-    """The fused CG kernels for state type `scalar`, the preconditioner input `layout` and
-    (LAYOUT_INTERLEAVED) `robots_per_group` robots interleaved per group."""
+def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
+    """The fused CG kernels for state type `scalar`, the preconditioner input `layout`,
+    (LAYOUT_INTERLEAVED) `robots_per_group` robots interleaved per group and the `matvec` form."""
+    zero_w = matvec == MATVEC_BLOCKS  # w is summed by atomics: zeroed where it was last read
     fk = fem_kernels(scalar)
     vec3, mat33 = fk["vec3"], fk["mat33"]
     RB = int(robots_per_group)
@@ -87,11 +93,25 @@ def cg_kernels(scalar, layout, robots_per_group):
             wp.atomic_add(S, b, col, v)
 
     @wp.func
-    def block_robot(node_robot: wp.array(dtype=wp.int32), blk: int, num_nodes: int):
-        # (robot of the block's last node, whether the whole block lies in it)
+    def block_robot(item_robot: wp.array(dtype=wp.int32), blk: int, num_items: int):
+        # (robot of the thread block's last item (node or nonzero), whether the whole block lies in it)
         bd = wp.block_dim()
-        b1 = node_robot[wp.min(blk * bd + bd - 1, num_nodes - 1)]
-        return b1, node_robot[wp.min(blk * bd, num_nodes - 1)] == b1
+        b1 = item_robot[wp.min(blk * bd + bd - 1, num_items - 1)]
+        return b1, item_robot[wp.min(blk * bd, num_items - 1)] == b1
+
+    @wp.func
+    def loop_test(F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32), max_iterations: int,
+                  num_robots: int):
+        # one thread, after an iteration: count it (if a robot was running before it) and set the
+        # loop condition (robots still running and iterations left)
+        it = F[num_robots + 1]
+        if F[num_robots + 2] > 0:
+            it = wp.min(it + 1, max_iterations)
+        F[num_robots + 1] = it
+        running = F[num_robots]
+        F[num_robots + 2] = running
+        F[num_robots] = 0
+        cond[0] = wp.where(running > 0 and it < max_iterations, 1, 0)
 
     @wp.func
     def write_input(p: int, R: mat33, r: vec3, nodes_per_robot: int, groups: int,
@@ -123,9 +143,9 @@ def cg_kernels(scalar, layout, robots_per_group):
     @wp.kernel(module="unique")
     def cg_init(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33),
                 rhs: wp.array(dtype=vec3), x: wp.array(dtype=vec3), PA: wp.array(dtype=mat33),
-                r: wp.array(dtype=vec3), y: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
-                S: wp.array2d(dtype=scalar), nodes_per_robot: int, groups: int, num_nodes: int,
-                inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
+                r: wp.array(dtype=vec3), y: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
+                node_robot: wp.array(dtype=wp.int32), S: wp.array2d(dtype=scalar), nodes_per_robot: int,
+                groups: int, num_nodes: int, inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
         # r = b - A x, b.b, r.r and the preconditioner's first input (one thread per node)
         blk, lane = wp.tid()
         p = blk * wp.block_dim() + lane
@@ -142,6 +162,8 @@ def cg_kernels(scalar, layout, robots_per_group):
             rr = wp.dot(acc, acc)
             if wp.static(layout == LAYOUT_INTERLEAVED):
                 y[p] = vec3()
+            if wp.static(zero_w):
+                w[p] = vec3()
             write_input(p, PA[p], acc, nodes_per_robot, groups, inp_flat, inp_nodes)
         robot_add(S, b, BB, uniform, bb, lane)
         robot_add(S, b, RR, uniform, rr, lane)
@@ -163,13 +185,16 @@ def cg_kernels(scalar, layout, robots_per_group):
             b = node_robot[p]
             u = PA[p] * Y[p]
             rp = r[p]
+            wk = w[p]
+            if wp.static(zero_w):
+                w[p] = vec3()
             if F[b] == 0 and F[num_robots + 1] < max_iterations:
                 g = S[b, GAMMA]
                 d = S[b, DELTA]
                 ao = S[b, ALPHA_OLD]
                 alpha = g / d
                 pn = u
-                sn = w[p]
+                sn = wk
                 if ao != scalar(0.0):
                     beta = g / S[b, GAMMA_OLD]
                     alpha = g / (d - beta * g / ao)
@@ -220,14 +245,35 @@ def cg_kernels(scalar, layout, robots_per_group):
         robot_add(S, b, GAMMA, uniform, ru, lane)
         robot_add(S, b, DELTA, uniform, wu, lane)
         if p == 0:
-            it = F[num_robots + 1]
-            if F[num_robots + 2] > 0:
-                it = wp.min(it + 1, max_iterations)
-            F[num_robots + 1] = it
-            running = F[num_robots]
-            F[num_robots + 2] = running
-            F[num_robots] = 0
-            cond[0] = wp.where(running > 0 and it < max_iterations, 1, 0)
+            loop_test(F, cond, max_iterations, num_robots)
+
+    @wp.kernel(module="unique")
+    def cg_matvec_blocks(block_row: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
+                         values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
+                         r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), block_robot_id: wp.array(dtype=wp.int32),
+                         S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
+                         max_iterations: int, num_robots: int, num_blocks: int):
+        # cg_matvec with one thread per nonzero block k = (i, j): w_i += A_k u_j (w zeroed by
+        # cg_update), delta += u_i . A_k u_j, and the diagonal block's thread adds gamma's r_i . u_i
+        blk, lane = wp.tid()
+        k = blk * wp.block_dim() + lane
+        b, uniform = block_robot(block_robot_id, blk, num_blocks)
+        ru = scalar(0.0)
+        wu = scalar(0.0)
+        if k < num_blocks:
+            b = block_robot_id[k]
+            i = block_row[k]
+            j = columns[k]
+            t = values[k] * (PA[j] * Y[j])
+            wp.atomic_add(w, i, t)
+            u = PA[i] * Y[i]
+            wu = wp.dot(u, t)
+            if i == j:
+                ru = wp.dot(r[i], u)
+        robot_add(S, b, GAMMA, uniform, ru, lane)
+        robot_add(S, b, DELTA, uniform, wu, lane)
+        if k == 0:
+            loop_test(F, cond, max_iterations, num_robots)
 
     @wp.kernel(module="unique")
     def cg_count(F: wp.array(dtype=wp.int32), num_robots: int, counts: wp.array(dtype=wp.int64)):
@@ -239,4 +285,4 @@ def cg_kernels(scalar, layout, robots_per_group):
             wp.atomic_add(counts, 1, wp.int64(1))
 
     return dict(cg_reset=cg_reset, cg_init=cg_init, cg_update=cg_update, cg_robot_step=cg_robot_step,
-                cg_matvec=cg_matvec, cg_count=cg_count)
+                cg_matvec=cg_matvec, cg_matvec_blocks=cg_matvec_blocks, cg_count=cg_count)

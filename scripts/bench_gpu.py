@@ -26,6 +26,7 @@ inverse stored in the state's type).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -118,26 +119,26 @@ def robot_for(key):
     return generated_trunk(resolution=res)
 
 
-def variants(device, dofs, dense_max_dofs, solvers, unrolls=(1,)):
-    """(linear solver, preconditioner, dense product, graph, unroll) compared for one robot: on the CPU its
+def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),)):
+    """(linear solver, preconditioner, dense product, graph, fused-cg options) compared for one robot: on the CPU its
     default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
     robot is small enough, the rotated rest inverse, each replayed as a graph or launched from
     Python, and the rotated rest inverse's packed (upper-triangle) product in a graph; fused-cg
-    with each of them in a graph, for each of `unrolls` (iterations per loop test)."""
+    with each of them in a graph, for each of `fused` ((cg_unroll, cg_matvec, cg_block_dim) options)."""
     if wp.get_device(device).is_cpu:
-        return [("scipy-lagged-lu", "-", "-", False, 1)]
+        return [("scipy-lagged-lu", "-", "-", False, None)]
     dense = dofs <= dense_max_dofs
     out = []
     if "warp-cg" in solvers:
-        out += [("warp-cg", "block-jacobi", "-", g, 1) for g in (False, True)]
+        out += [("warp-cg", "block-jacobi", "-", g, None) for g in (False, True)]
         if dense:
-            out += [("warp-cg", "rotated-rest-inverse", "gemv", g, 1) for g in (False, True)]
-            out += [("warp-cg", "rotated-rest-inverse", "packed", True, 1)]
+            out += [("warp-cg", "rotated-rest-inverse", "gemv", g, None) for g in (False, True)]
+            out += [("warp-cg", "rotated-rest-inverse", "packed", True, None)]
     if "fused-cg" in solvers:
-        for k in unrolls:
-            out += [("fused-cg", "block-jacobi", "-", True, k)]
+        for f in fused:
+            out += [("fused-cg", "block-jacobi", "-", True, f)]
             if dense:
-                out += [("fused-cg", "rotated-rest-inverse", p, True, k) for p in ("gemv", "packed")]
+                out += [("fused-cg", "rotated-rest-inverse", p, True, f) for p in ("gemv", "packed")]
     return out
 
 
@@ -155,49 +156,57 @@ def main(argv=None):
                     help="the batches' dense preconditioner products compared on CUDA")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
                     help="the CG implementations compared on CUDA")
-    ap.add_argument("--unroll", type=int, nargs="*", default=[1, 4],
+    ap.add_argument("--unroll", type=int, nargs="*", default=[2],
                     help="fused-cg: iterations per test of the device loop's condition, compared (single robot); "
                          "the batches use the first")
+    ap.add_argument("--cg-matvec", nargs="*", default=["rows"], choices=["rows", "blocks"],
+                    help="fused-cg: its matrix product, a thread per node or per nonzero block (single robot)")
+    ap.add_argument("--cg-block-dim", type=int, nargs="*", default=[256],
+                    help="fused-cg: threads per block of its vector kernels (single robot)")
     ap.add_argument("--max-iterations", type=int, default=20000,
                     help="CG iteration cap per solve (a solve that reaches it is counted as unconverged)")
     ap.add_argument("--json", default=None, help="write every row here too")
     ap.add_argument("--equilibrium-cache", default=None,
                     help="folder of the trunks' static equilibria (read if there, else solved and written)")
     a = ap.parse_args(argv)
+    fused = list(itertools.product(a.unroll, a.cg_matvec, a.cg_block_dim))
     dev = wp.get_device(a.device)
     bw = None if dev.is_cpu else copy_bandwidth(dev)
     rows = []
     print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), warp {wp.__version__}, CG tol {a.tol:g}, "
           f"median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""), flush=True)
-    print("| trunk | nodes | tets | dtype | solver | preconditioner | product | graph | unroll | ms/step | CG it/step "
-          "| unconverged | ms per CG it | floor per CG it [ms] |")
+    print("| trunk | nodes | tets | dtype | solver | preconditioner | product | graph | fused (unroll matvec block) "
+          "| ms/step | CG it/step | unconverged | ms per CG it | floor per CG it [ms] |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for solver, pre, product, graph, unroll in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs,
-                                                                a.solvers, a.unroll):
+            for solver, pre, product, graph, f in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs,
+                                                           a.solvers, fused):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
-                    preconditioner_product=product if product != "-" else "auto", cg_unroll=unroll)
+                    preconditioner_product=product if product != "-" else "auto")
+                if f is not None:
+                    opts.update(cg_unroll=f[0], cg_matvec=f[1], cg_block_dim=f[2])
+                fcfg = "-" if f is None else " ".join(map(str, f))
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "
-                                                   f"unroll={unroll}")
+                                                   f"fused={fcfg}")
                 if got is None:
                     continue
                 ms, its, failed = got
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
-                           solver=solver, preconditioner=pre, product=product, graph=graph, unroll=unroll,
+                           solver=solver, preconditioner=pre, product=product, graph=graph, fused=fcfg,
                            ms_per_step=ms,
                            cg_its_per_step=its, unconverged=failed,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
                 print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {product} | {graph} | "
-                      f"{unroll} | "
+                      f"{fcfg} | "
                       f"{ms:.3f} | {its:.1f} | {failed} | "
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)

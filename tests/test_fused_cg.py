@@ -35,14 +35,14 @@ def textbook_pcg(A, b, M, x0, tol, max_iterations=10000):
     raise AssertionError("textbook PCG did not converge")
 
 
-def bent_solver(device, preconditioner, product="gemv"):
+def bent_solver(device, preconditioner, product="gemv", matvec="rows"):
     """A fused-cg solver with its matrix and right-hand side assembled on the beam bent by its
     cable (element rotations far from the rest shape's)."""
     robot = beam()
     eq = robot.equilibrium([0.3])
     sim = ws.Simulator(robot, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10,
                        preconditioner=preconditioner, preconditioner_product=product,
-                       preconditioner_storage="float64")
+                       preconditioner_storage="float64", cg_matvec=matvec)
     s, m = sim.solver, sim.model
     s.prepare(sim.dt)
     q = wp.array(eq.positions.astype(m.np_dtype), dtype=m.vec3, device=m.device)
@@ -66,18 +66,19 @@ def dense_preconditioner(solver):
     return R @ P.dense().astype(np.float64) @ R.T
 
 
-@pytest.mark.parametrize("preconditioner,product", [("block-jacobi", "gemv"), ("rotated-rest-inverse", "gemv"),
-                                                    ("rotated-rest-inverse", "packed"),
-                                                    ("rotated-rest-inverse", "gemm")])
-def test_fused_cg_follows_textbook_pcg(device, preconditioner, product):
-    s, m = bent_solver(device, preconditioner, product)
+@pytest.mark.parametrize("preconditioner,product,matvec", [
+    ("block-jacobi", "gemv", "rows"), ("block-jacobi", "gemv", "blocks"), ("rotated-rest-inverse", "gemv", "rows"),
+    ("rotated-rest-inverse", "packed", "rows"), ("rotated-rest-inverse", "packed", "blocks"),
+    ("rotated-rest-inverse", "gemm", "rows")])
+def test_fused_cg_follows_textbook_pcg(device, preconditioner, product, matvec):
+    s, m = bent_solver(device, preconditioner, product, matvec)
     A = s._scipy_matrix().tocsr()
     b = s.rhs.numpy().ravel().astype(np.float64)
     x0 = np.random.default_rng(3).normal(scale=1e-4, size=b.size)
     x0[np.repeat(m.fixed.numpy() != 0, 3)] = 0.0
     ref, k_ref = textbook_pcg(A, b, dense_preconditioner(s), x0, s.tol)
     x = wp.array(x0.reshape(-1, 3), dtype=m.vec3, device=m.device)
-    its, unconverged, rel = FusedCG(s, s.tol, 1000).solve(s.rhs, x)
+    its, unconverged, rel = FusedCG(s, s.tol, 1000, matvec=matvec).solve(s.rhs, x)
     assert unconverged == 0 and rel <= s.tol
     assert abs(its - k_ref) <= 1, (its, k_ref)
     got = x.numpy().ravel()
@@ -118,14 +119,15 @@ def test_fused_cg_stops_each_robot_on_its_own_test_and_caps_iterations(device):
     assert cg.F.numpy()[:3].tolist() == [1, 1, 0]
 
 
-def test_mixed_batch_with_fused_cg_matches_runs_alone(device):
+@pytest.mark.parametrize("matvec", ["rows", "blocks"])
+def test_mixed_batch_with_fused_cg_matches_runs_alone(device, matvec):
     """Robots of different meshes (block Jacobi, per-robot scalars) each follow their run alone."""
     robots = [beam(cells=(8, 2, 2)), beam(4e5, cells=(6, 1, 2), length=0.04)]
     tensions = [[0.1], [0.05]]
     alone = [ws.Simulator(r, dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
              for r, u in zip(robots, tensions)]
     joined, layout = batch(robots)
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-12)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-12, cg_matvec=matvec)
     tr = sim.run(0.1, tensions=layout.join(tensions))
     assert sim.solver.preconditioner.name == "block-jacobi"
     for a, part in zip(alone, layout.split(tr, robots)):
@@ -169,3 +171,5 @@ def test_unrolled_loop_gives_the_same_solve(device):
         assert capped[0] == its - 2 and capped[1] >= 1 and capped[2] > s.tol, capped
     with pytest.raises(ws.ModelError, match="unroll"):
         FusedCG(s, s.tol, 10, unroll=0)
+    with pytest.raises(ws.ModelError, match="matvec"):
+        FusedCG(s, s.tol, 10, matvec="columns")

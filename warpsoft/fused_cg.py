@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from kernels.cg import BB, LAYOUT_INTERLEAVED, NUM_SCALARS, RR_LAST, cg_kernels
+from kernels.cg import BB, LAYOUT_INTERLEAVED, MATVEC_BLOCKS, MATVEC_ROWS, NUM_SCALARS, RR_LAST, cg_kernels
 
 from .errors import ModelError
 
@@ -44,9 +44,11 @@ class FusedCG:
             summed per block first); the cpu device runs blocks of one thread.
         unroll: iterations per test of the loop condition (up to unroll - 1 iterations after
             convergence are run as no-ops, and not counted).
+        matvec: "rows" (one thread per node) or "blocks" (one thread per nonzero 3x3 block of
+            A, about 15 times the threads: for meshes too small to fill the GPU).
     """
 
-    def __init__(self, solver, tol, max_iterations, block_dim=256, unroll=1):
+    def __init__(self, solver, tol, max_iterations, block_dim=256, unroll=1, matvec=MATVEC_ROWS):
         m = self.model = solver.model
         self.P = solver.preconditioner
         if self.P is None:
@@ -56,6 +58,9 @@ class FusedCG:
         self.unroll = int(unroll)
         if self.unroll < 1:
             raise ModelError(f"FusedCG: unroll must be >= 1 iterations per test; got {unroll}")
+        if matvec not in (MATVEC_ROWS, MATVEC_BLOCKS):
+            raise ModelError(f"FusedCG: matvec must be {MATVEC_ROWS!r} or {MATVEC_BLOCKS!r}; got {matvec!r}")
+        self.matvec = matvec
         dev, N = m.device, m.num_nodes
         self.block_dim = 1 if dev.is_cpu else int(block_dim)
         self.blocks = -(-N // self.block_dim)
@@ -64,10 +69,12 @@ class FusedCG:
         self.num_robots = len(node_offsets) - 1
         robot = np.repeat(np.arange(self.num_robots), np.diff(node_offsets))
         self.node_robot = wp.array(robot.astype(np.int32), dtype=wp.int32, device=dev)
+        # the robot of each nonzero block (its row's), for the per-block matvec
+        self.nonzero_robot = wp.array(robot[m.block_row.numpy()].astype(np.int32), dtype=wp.int32, device=dev)
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         layout = self.P.fused_layout
         RB = self.P.kernels["vecRB"]._length_ if layout == LAYOUT_INTERLEAVED else 1
-        self.kernels = cg_kernels(m.scalar, layout, RB)
+        self.kernels = cg_kernels(m.scalar, layout, RB, matvec)
         z = lambda: wp.zeros(N, dtype=m.vec3, device=dev)
         self.r, self.w, self.p, self.s = z(), z(), z(), z()
         self.S = wp.zeros((self.num_robots, NUM_SCALARS), dtype=m.scalar, device=dev)
@@ -84,8 +91,10 @@ class FusedCG:
         self.nodes_per_robot = getattr(self.P, "robot_nodes", N)
         self.groups = getattr(self.P, "groups", 1)
 
-    def _launch_nodes(self, name, inputs):
-        wp.launch(self.kernels[name], (self.blocks, self.block_dim), block_dim=self.block_dim,
+    def _launch_nodes(self, name, inputs, items=None):
+        """Launch a per-node (or per-`items`) kernel in whole thread blocks of block_dim."""
+        blocks = self.blocks if items is None else -(-items // self.block_dim)
+        wp.launch(self.kernels[name], (blocks, self.block_dim), block_dim=self.block_dim,
                   device=self.model.device, inputs=inputs)
 
     def _precondition(self):
@@ -96,10 +105,16 @@ class FusedCG:
                       inputs=[self.S, self.F, m.scalar(self.tol ** 2), self.num_robots])
 
     def _matvec(self):
-        A = self.model.A
+        m = self.model
+        A = m.A
+        if self.matvec == MATVEC_BLOCKS:
+            self._launch_nodes("cg_matvec_blocks", [m.block_row, A.columns, A.values, self.PA, self.Y, self.r,
+                                                    self.w, self.nonzero_robot, self.S, self.F, self.condition,
+                                                    self.max_iterations, self.num_robots, m.nnzb], items=m.nnzb)
+            return
         self._launch_nodes("cg_matvec", [A.offsets, A.columns, A.values, self.PA, self.Y, self.r, self.w,
                                          self.node_robot, self.S, self.F, self.condition,
-                                         self.max_iterations, self.num_robots, self.model.num_nodes])
+                                         self.max_iterations, self.num_robots, m.num_nodes])
 
     def _iterations(self, x):
         N = self.model.num_nodes
@@ -120,7 +135,7 @@ class FusedCG:
         m = self.model
         A, N = m.A, m.num_nodes
         wp.launch(self.kernels["cg_reset"], self.num_robots, device=m.device, inputs=[self.S, self.F, self.num_robots])
-        self._launch_nodes("cg_init", [A.offsets, A.columns, A.values, b, x, self.PA, self.r, self.y,
+        self._launch_nodes("cg_init", [A.offsets, A.columns, A.values, b, x, self.PA, self.r, self.y, self.w,
                                        self.node_robot, self.S, self.nodes_per_robot, self.groups, N,
                                        self.inp_flat, self.inp_nodes])
         self._precondition()

@@ -86,11 +86,14 @@ class ImplicitEuler:
             warpsoft.preconditioner.RotatedRestInverse).
         cg_unroll: of "fused-cg", CG iterations per test of its device loop's condition
             (warpsoft.fused_cg.FusedCG; 2: the fastest of 1, 2, 4 for the 1577-node trunk on an H100).
+        cg_matvec, cg_block_dim: of "fused-cg", its matrix product ("rows": a thread per node,
+            "blocks": a thread per nonzero block) and its threads per block on CUDA.
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
-                 dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2):
+                 dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2, cg_matvec="rows",
+                 cg_block_dim=256):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -126,6 +129,8 @@ class ImplicitEuler:
         self._cg = {}  # check_every -> warp.optim.linear.CG functor
         self._fused = None  # the FusedCG of "fused-cg", built with the preconditioner
         self.cg_unroll = int(cg_unroll)
+        self.cg_matvec = cg_matvec
+        self.cg_block_dim = int(cg_block_dim)
         self.consistent_mass = bool(np.any(m.M.values.numpy().reshape(-1, 9)[m.block_row.numpy() != m.block_col.numpy()]))
         self.last_iterations = 0
         self._host_iterations = 0
@@ -288,7 +293,8 @@ class ImplicitEuler:
         if self._fused is None:
             from .fused_cg import FusedCG
 
-            self._fused = FusedCG(self, self.tol, self.max_iterations, unroll=self.cg_unroll)
+            self._fused = FusedCG(self, self.tol, self.max_iterations, unroll=self.cg_unroll,
+                                  matvec=self.cg_matvec, block_dim=self.cg_block_dim)
         b = self.rhs if b is None else b
         x = self.dv if x is None else x
         if device_side:
