@@ -14,8 +14,8 @@ reduction phase instead of two:
 An iteration is three kernels: `cg_update` (the recurrences, r.r, and the preconditioner's
 input R^T r), the preconditioner product (whose one thread per robot also takes the robot's
 convergence test and rolls its scalars over: `robot_step`), and `cg_matvec` (w = A u with
-u = PA Y read on the fly, PA Y being R y for the rotated rest inverse and D^{-1} r for block
-Jacobi, and the two dot products; its thread 0 sets the loop condition), either one thread
+u = PA Y (+ PB YB) read on the fly, PA Y being R y for the rotated rest inverse, D^{-1} r for block
+Jacobi and D^{-1} r + R y for the two-level preconditioner, and the two dot products; its thread 0 sets the loop condition), either one thread
 per node (block row, MATVEC_ROWS) or one thread per nonzero 3x3 block (MATVEC_BLOCKS: w summed by
 atomics, delta = sum over blocks of u_i . A_ij u_j, for more threads on small meshes). Every robot of a
 batch has its own scalars (row b of S) and stops on its own test (its flag F[b]); robots
@@ -73,9 +73,10 @@ def robot_step_func(scalar):
 
 
 @functools.lru_cache(maxsize=None)
-def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
+def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=False):
     """The fused CG kernels for state type `scalar`, the preconditioner input `layout`,
-    (LAYOUT_INTERLEAVED) `robots_per_group` robots interleaved per group and the `matvec` form."""
+    (LAYOUT_INTERLEAVED) `robots_per_group` robots interleaved per group, the `matvec` form and
+    whether the preconditioned residual has `two_terms` (u = PA Y + PB YB)."""
     zero_w = matvec == MATVEC_BLOCKS  # w is summed by atomics: zeroed where it was last read
     fk = fem_kernels(scalar)
     vec3, mat33 = fk["vec3"], fk["mat33"]
@@ -98,6 +99,15 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
         bd = wp.block_dim()
         b1 = item_robot[wp.min(blk * bd + bd - 1, num_items - 1)]
         return b1, item_robot[wp.min(blk * bd, num_items - 1)] == b1
+
+    @wp.func
+    def precond_at(i: int, PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33),
+                   YB: wp.array(dtype=vec3)):
+        # the preconditioned residual u_i
+        u = PA[i] * Y[i]
+        if wp.static(two_terms):
+            u = u + PB[i] * YB[i]
+        return u
 
     @wp.func
     def loop_test(F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32), max_iterations: int,
@@ -169,7 +179,8 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
         robot_add(S, b, RR, uniform, rr, lane)
 
     @wp.kernel(module="unique")
-    def cg_update(PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
+    def cg_update(PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33),
+                  YB: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
                   x: wp.array(dtype=vec3), r: wp.array(dtype=vec3), pv: wp.array(dtype=vec3),
                   sv: wp.array(dtype=vec3), y: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
                   robot_start: wp.array(dtype=wp.int32), S: wp.array2d(dtype=scalar),
@@ -183,7 +194,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
         rr = scalar(0.0)
         if p < num_nodes:
             b = node_robot[p]
-            u = PA[p] * Y[p]
+            u = precond_at(p, PA, Y, PB, YB)
             rp = r[p]
             wk = w[p]
             if wp.static(zero_w):
@@ -221,6 +232,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
     @wp.kernel(module="unique")
     def cg_matvec(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                   values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
+                  PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3),
                   r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), node_robot: wp.array(dtype=wp.int32),
                   S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
                   max_iterations: int,
@@ -237,8 +249,8 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
             acc = vec3()
             for k in range(offsets[p], offsets[p + 1]):
                 j = columns[k]
-                acc = acc + values[k] * (PA[j] * Y[j])
-            u = PA[p] * Y[p]
+                acc = acc + values[k] * precond_at(j, PA, Y, PB, YB)
+            u = precond_at(p, PA, Y, PB, YB)
             w[p] = acc
             ru = wp.dot(r[p], u)
             wu = wp.dot(acc, u)
@@ -250,7 +262,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
     @wp.kernel(module="unique")
     def cg_matvec_blocks(block_row: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                          values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
-                         r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), block_robot_id: wp.array(dtype=wp.int32),
+                         PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3), r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), block_robot_id: wp.array(dtype=wp.int32),
                          S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
                          max_iterations: int, num_robots: int, num_blocks: int):
         # cg_matvec with one thread per nonzero block k = (i, j): w_i += A_k u_j (w zeroed by
@@ -264,9 +276,9 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS):
             b = block_robot_id[k]
             i = block_row[k]
             j = columns[k]
-            t = values[k] * (PA[j] * Y[j])
+            t = values[k] * precond_at(j, PA, Y, PB, YB)
             wp.atomic_add(w, i, t)
-            u = PA[i] * Y[i]
+            u = precond_at(i, PA, Y, PB, YB)
             wu = wp.dot(u, t)
             if i == j:
                 ru = wp.dot(r[i], u)

@@ -88,6 +88,14 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         z[i] = rotated_axpby(R[i], x[i], alpha, beta, y, i)
 
     @wp.kernel(module="unique")
+    def two_level_axpby(D: wp.array(dtype=mat33), r: wp.array(dtype=vec3), R: wp.array(dtype=mat33),
+                        x: wp.array(dtype=vec3), y: wp.array(dtype=vec3), alpha: scalar, beta: scalar,
+                        z: wp.array(dtype=vec3)):
+        # z_i = alpha (D_i r_i + R_i x_i) + beta y_i (the two-level preconditioner's two terms)
+        i = wp.tid()
+        z[i] = rotated_axpby(R[i], x[i], alpha, beta, y, i) + alpha * (D[i] * r[i])
+
+    @wp.kernel(module="unique")
     def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=vecRB), n: int, chunk: int,
                     groups: int, num_robots: int, out: wp.array(dtype=scalar), cg_S: wp.array2d(dtype=scalar),
                     cg_F: wp.array(dtype=wp.int32), cg_tol_sq: scalar, cg_step: int):
@@ -110,7 +118,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
 
     return dict(vecRB=vecRB, accumulate_rotations=accumulate_rotations, nodal_rotations=nodal_rotations,
                 rotate_transpose=rotate_transpose, rotate_transpose_nodes=rotate_transpose_nodes,
-                rotate_axpby=rotate_axpby, dense_apply=dense_apply)
+                rotate_axpby=rotate_axpby, two_level_axpby=two_level_axpby, dense_apply=dense_apply)
 
 
 @functools.lru_cache(maxsize=None)

@@ -60,13 +60,15 @@ def copy_bandwidth(device, nbytes=1 << 28):
 
 def cg_iteration_bytes(solver):
     """Bytes one CG iteration must move at least: BSR values + columns, the gathered x, ~6 vector
-    passes, and the stored dense inverse once (the rotated rest inverse; shared by a batch)."""
+    passes, and the stored dense inverse (the rotated rest inverse) or coarse space (two-level)
+    once, shared by a batch."""
     model = solver.model
     s = 8 if model.dtype == "float64" else 4
     n3 = 3 * model.num_nodes
     bsr = model.nnzb * (9 * s + 4) + model.nnzb * 3 * s + n3 * s + 6 * 2 * n3 * s
-    P = getattr(solver.preconditioner, "P", None)
-    return bsr + (0 if P is None else P.capacity)
+    pre = solver.preconditioner
+    dense = [getattr(pre, name, None) for name in ("P", "V", "W")]  # the dense inverse, or the coarse space
+    return bsr + sum(d.capacity for d in dense if d is not None)
 
 
 def measure(sim, u, steps):
@@ -154,6 +156,8 @@ def main(argv=None):
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
                     help="the batches' dense preconditioner products compared on CUDA")
+    ap.add_argument("--two-level", type=int, nargs="*", default=[],
+                    help="batches: also the rotated-two-level preconditioner with these coarse_modes")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
                     help="the CG implementations compared on CUDA")
     ap.add_argument("--unroll", type=int, nargs="*", default=[2],
@@ -223,16 +227,21 @@ def main(argv=None):
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
                 # gemm: the stored inverse in the state's type (the tiled product needs one type)
-                configs = [(None, None, None)] if dev.is_cpu else [
-                    (solver, p, dtype if p == "gemm" else "float32") for solver in a.solvers for p in a.products]
+                configs = [(None, None, None, None)] if dev.is_cpu else [
+                    (solver, "rotated-rest-inverse", p, dtype if p == "gemm" else "float32")
+                    for solver in a.solvers for p in a.products] + [
+                    (solver, "rotated-two-level", k, None) for solver in a.solvers for k in a.two_level]
                 opts = {} if dev.is_cpu else dict(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
-                for solver, product, storage in configs:
-                    if product is not None:
+                for solver, pre, product, storage in configs:
+                    if pre == "rotated-two-level":  # "product": its coarse_modes
+                        sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product)
+                        sim.reset(positions=layout.join([q_eq] * B))
+                    elif product is not None:
                         # the same simulator (model, batch) with another solver: new preconditioner, captures
-                        sim.configure_solver(linear_solver=solver, preconditioner_product=product,
+                        sim.configure_solver(linear_solver=solver, preconditioner=pre, preconditioner_product=product,
                                              preconditioner_storage=storage)
                         sim.reset(positions=layout.join([q_eq] * B))
                     got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {product}")
@@ -242,7 +251,7 @@ def main(argv=None):
                     floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                     P = sim.solver.preconditioner
                     pre = P.name if P else sim.solver.linear_solver
-                    product = getattr(P, "product", "-")
+                    product = getattr(P, "product", f"k={getattr(P, 'coarse_modes', '-')}")
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,

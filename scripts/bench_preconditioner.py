@@ -10,8 +10,8 @@ to a relative residual of 1e-6 with:
 - the rotated rest-shape inverse R A_0^{-1} R^T, R one rotation per node (the polar factor of the
   volume-weighted sum of the rotations of its tetrahedra), computed here in numpy, independently
   of warpsoft.preconditioner, which implements it on the device;
-- two-level (not in warpsoft yet; a study for batches, whose dense product costs 2 n^2 flops per
-  robot and iteration): block Jacobi of A plus a rotated coarse correction on the k lowest
+- two-level (on the device: preconditioner="rotated-two-level"; for batches, whose dense product
+  costs 2 n^2 flops per robot and iteration): block Jacobi of A plus a rotated coarse correction on the k lowest
   eigenvectors V of A_0, M = D^{-1} + R V Lambda^{-1} V^T R^T, 4 n k + 15 n flops per iteration.
 
     python scripts/bench_preconditioner.py [--preset softrobots] [--tension 2.0]

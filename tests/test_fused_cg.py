@@ -52,24 +52,30 @@ def bent_solver(device, preconditioner, product="gemv", matvec="rows"):
     return s, m
 
 
-def dense_preconditioner(solver):
-    P = solver.preconditioner
-    N = solver.model.num_nodes
+def block_diagonal(blocks):
+    N = len(blocks)
     M = np.zeros((3 * N, 3 * N))
+    for i, blk in enumerate(blocks):
+        M[3 * i:3 * i + 3, 3 * i:3 * i + 3] = blk
+    return M
+
+
+def dense_preconditioner(solver):
+    """The preconditioner as a dense matrix, from its parts (written out here, not by its code)."""
+    P = solver.preconditioner
     if P.name == "block-jacobi":
-        for i, blk in enumerate(P.inv.numpy()):
-            M[3 * i:3 * i + 3, 3 * i:3 * i + 3] = blk
-        return M
-    R = np.zeros_like(M)
-    for i, blk in enumerate(P.R.numpy()):
-        R[3 * i:3 * i + 3, 3 * i:3 * i + 3] = blk
+        return block_diagonal(P.inv.numpy())
+    R = block_diagonal(P.R.numpy())
+    if P.name == "rotated-two-level":
+        V = P.V.numpy().astype(np.float64)
+        return block_diagonal(P.jacobi.inv.numpy()) + R @ V @ np.diag(1.0 / P.eigenvalues) @ V.T @ R.T
     return R @ P.dense().astype(np.float64) @ R.T
 
 
 @pytest.mark.parametrize("preconditioner,product,matvec", [
     ("block-jacobi", "gemv", "rows"), ("block-jacobi", "gemv", "blocks"), ("rotated-rest-inverse", "gemv", "rows"),
     ("rotated-rest-inverse", "packed", "rows"), ("rotated-rest-inverse", "packed", "blocks"),
-    ("rotated-rest-inverse", "gemm", "rows")])
+    ("rotated-rest-inverse", "gemm", "rows"), ("rotated-two-level", "-", "rows"), ("rotated-two-level", "-", "blocks")])
 def test_fused_cg_follows_textbook_pcg(device, preconditioner, product, matvec):
     s, m = bent_solver(device, preconditioner, product, matvec)
     A = s._scipy_matrix().tocsr()
@@ -84,7 +90,24 @@ def test_fused_cg_follows_textbook_pcg(device, preconditioner, product, matvec):
     got = x.numpy().ravel()
     assert np.linalg.norm(A @ got - b) <= s.tol * np.linalg.norm(b) * (1 + 1e-6)
     assert np.linalg.norm(got - ref) <= 1e-8 * np.linalg.norm(ref)
-    assert k_ref > (2 if preconditioner != "block-jacobi" else 20)  # the solve is not trivial
+    assert k_ref > (2 if preconditioner == "rotated-rest-inverse" else 20)  # the solve is not trivial
+
+
+def test_two_level_coarse_space_is_the_softest_modes_of_the_rest_matrix():
+    """V, Lambda of the two-level preconditioner: eigenpairs of A_0 (residual), and the k smallest
+    eigenvalues of A_0 (a dense eigensolver as the independent truth)."""
+    from warpsoft.preconditioner import RotatedTwoLevel, rest_matrix
+
+    sim = ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg", preconditioner="rotated-two-level", coarse_modes=12)
+    sim.solver.prepare(sim.dt)
+    P = sim.solver.preconditioner
+    assert isinstance(P, RotatedTwoLevel) and P.V.shape == (3 * beam().num_nodes, 12)
+    A0 = rest_matrix(sim.solver, sim.dt, beam().num_nodes).toarray()
+    V = P.V.numpy()
+    assert np.linalg.norm(A0 @ V - V * P.eigenvalues) <= 1e-8 * np.linalg.norm(A0)
+    np.testing.assert_allclose(np.sort(P.eigenvalues), np.linalg.eigvalsh(A0)[:12], rtol=1e-8)
+    with pytest.raises(ws.ModelError, match="coarse_modes"):
+        RotatedTwoLevel(sim.solver, sim.dt, coarse_modes=0)
 
 
 def test_fused_cg_stops_each_robot_on_its_own_test_and_caps_iterations(device):
@@ -131,6 +154,23 @@ def test_mixed_batch_with_fused_cg_matches_runs_alone(device, matvec):
     tr = sim.run(0.1, tensions=layout.join(tensions))
     assert sim.solver.preconditioner.name == "block-jacobi"
     for a, part in zip(alone, layout.split(tr, robots)):
+        d = np.abs(a.positions[-1] - a.positions[0]).max()
+        assert np.abs(part.positions[-1] - a.positions[-1]).max() <= 1e-8 * d
+
+
+@pytest.mark.parametrize("solver", ["fused-cg", "warp-cg"])
+def test_two_level_batch_matches_runs_alone(device, solver):
+    """A batch of one mesh with the two-level preconditioner (coarse space shared, built from robot
+    0): each robot follows its run alone (sparse LU)."""
+    youngs, tensions = [2e5, 5e5, 3e5], [[0.1], [0.2], [0.0]]
+    alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
+             for E, u in zip(youngs, tensions)]
+    joined, layout = batch([beam(E) for E in youngs])
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=solver, tol=1e-12,
+                       preconditioner="rotated-two-level", coarse_modes=16)
+    tr = sim.run(0.1, tensions=layout.join(tensions))
+    assert sim.solver.preconditioner.num_robots == 3
+    for a, part in zip(alone, layout.split(tr, [beam(E) for E in youngs])):
         d = np.abs(a.positions[-1] - a.positions[0]).max()
         assert np.abs(part.positions[-1] - a.positions[-1]).max() <= 1e-8 * d
 

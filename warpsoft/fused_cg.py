@@ -74,7 +74,8 @@ class FusedCG:
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         layout = self.P.fused_layout
         RB = self.P.kernels["vecRB"]._length_ if layout == LAYOUT_INTERLEAVED else 1
-        self.kernels = cg_kernels(m.scalar, layout, RB, matvec)
+        two_terms = getattr(self.P, "fused_PB", None) is not None
+        self.kernels = cg_kernels(m.scalar, layout, RB, matvec, two_terms)
         z = lambda: wp.zeros(N, dtype=m.vec3, device=dev)
         self.r, self.w, self.p, self.s = z(), z(), z(), z()
         self.S = wp.zeros((self.num_robots, NUM_SCALARS), dtype=m.scalar, device=dev)
@@ -82,8 +83,13 @@ class FusedCG:
         self.condition = wp.zeros(1, dtype=wp.int32, device=dev)
         empty_s = wp.zeros(1, dtype=m.scalar, device=dev)
         empty_v = wp.zeros(1, dtype=m.vec3, device=dev)
+        # u_i = PA_i Y_i (+ PB_i YB_i); a Y of None is the CG's own residual
         self.PA = self.P.fused_PA
         self.Y = self.r if self.P.fused_Y is None else self.P.fused_Y
+        self.PB, self.YB = self.PA, self.Y  # unread unless two_terms
+        if two_terms:
+            self.PB = self.P.fused_PB
+            self.YB = self.r if self.P.fused_YB is None else self.P.fused_YB
         # the product's output (zeroed where it accumulates) and input, in the preconditioner's layout
         self.y = getattr(self.P, "t2", empty_v)
         self.inp_flat = getattr(self.P, "t1_flat", empty_s)
@@ -108,18 +114,21 @@ class FusedCG:
         m = self.model
         A = m.A
         if self.matvec == MATVEC_BLOCKS:
-            self._launch_nodes("cg_matvec_blocks", [m.block_row, A.columns, A.values, self.PA, self.Y, self.r,
+            self._launch_nodes("cg_matvec_blocks", [m.block_row, A.columns, A.values, self.PA, self.Y, self.PB,
+                                                    self.YB, self.r,
                                                     self.w, self.nonzero_robot, self.S, self.F, self.condition,
                                                     self.max_iterations, self.num_robots, m.nnzb], items=m.nnzb)
             return
-        self._launch_nodes("cg_matvec", [A.offsets, A.columns, A.values, self.PA, self.Y, self.r, self.w,
+        self._launch_nodes("cg_matvec", [A.offsets, A.columns, A.values, self.PA, self.Y, self.PB, self.YB,
+                                         self.r, self.w,
                                          self.node_robot, self.S, self.F, self.condition,
                                          self.max_iterations, self.num_robots, m.num_nodes])
 
     def _iterations(self, x):
         N = self.model.num_nodes
         for _ in range(self.unroll):
-            self._launch_nodes("cg_update", [self.PA, self.Y, self.w, x, self.r, self.p, self.s, self.y,
+            self._launch_nodes("cg_update", [self.PA, self.Y, self.PB, self.YB, self.w, x, self.r, self.p, self.s,
+                                             self.y,
                                              self.node_robot, self.robot_start, self.S, self.F, self.max_iterations,
                                              self.num_robots, self.nodes_per_robot, self.groups, N, self.inp_flat,
                                              self.inp_nodes])

@@ -86,6 +86,8 @@ class ImplicitEuler:
             warpsoft.preconditioner.RotatedRestInverse).
         cg_unroll: of "fused-cg", CG iterations per test of its device loop's condition
             (warpsoft.fused_cg.FusedCG; 2: the fastest of 1, 2, 4 for the 1577-node trunk on an H100).
+        coarse_modes: the coarse space of preconditioner="rotated-two-level"
+            (warpsoft.preconditioner.RotatedTwoLevel).
         cg_matvec, cg_block_dim: of "fused-cg", its matrix product ("rows": a thread per node,
             "blocks": a thread per nonzero block) and its threads per block on CUDA.
     """
@@ -93,7 +95,7 @@ class ImplicitEuler:
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
                  dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2, cg_matvec="rows",
-                 cg_block_dim=256):
+                 cg_block_dim=256, coarse_modes=64):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -124,6 +126,7 @@ class ImplicitEuler:
         self.preconditioner_name = preconditioner
         self.preconditioner_storage = preconditioner_storage
         self.dense_max_dofs = int(dense_max_dofs)
+        self.coarse_modes = int(coarse_modes)
         self.preconditioner_product = preconditioner_product
         self.preconditioner = None  # built by prepare(h) for warp-cg
         self._cg = {}  # check_every -> warp.optim.linear.CG functor
@@ -172,7 +175,8 @@ class ImplicitEuler:
         self.preconditioner = make_preconditioner(self.preconditioner_name, self, h,
                                                   dense_max_dofs=self.dense_max_dofs,
                                                   storage=self.preconditioner_storage,
-                                                  product=self.preconditioner_product)
+                                                  product=self.preconditioner_product,
+                                                  coarse_modes=self.coarse_modes)
         self._cg = {}
         self._fused = None
 

@@ -20,6 +20,12 @@ iterations, against 1100-1300 for Jacobi. Its cost is one dense product per iter
 
     "block-jacobi": z = D^{-1} r with D the 3x3 diagonal blocks of A (any size).
 
+    "rotated-two-level": z = D^{-1} r + R V Lambda^{-1} V^T R^T r, block Jacobi plus a coarse
+    correction on the k softest modes of A_0 (A_0 V = V Lambda), turned like the rest inverse:
+    4 n k flops per iteration instead of the dense inverse's 2 n^2, for 2-4 times its iterations
+    (scripts/bench_preconditioner.py): meant for batches, where the dense product's arithmetic
+    is what bounds the step.
+
 Each object exposes `operator` (a warp.optim.linear.LinearOperator for CG's `M`),
 `update()`, launched after every assembly, and what the fused CG (warpsoft.fused_cg) needs:
 `fused_layout` (where its input R^T r goes, kernels/cg.py), `fused_PA`/`fused_Y` (u_i =
@@ -32,6 +38,7 @@ import logging
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse.linalg as spla
 import warp as wp
 import warp.optim.linear as wla
 
@@ -42,7 +49,7 @@ from .errors import ModelError
 
 log = logging.getLogger("warpsoft")
 
-PRECONDITIONERS = ("auto", "block-jacobi", "rotated-rest-inverse")
+PRECONDITIONERS = ("auto", "block-jacobi", "rotated-rest-inverse", "rotated-two-level")
 DENSE_PRODUCTS = ("auto", "gemv", "packed", "gemm")
 
 
@@ -75,6 +82,39 @@ class BlockJacobi:
         m = self.model
         wp.launch(self.kernels["rotate_axpby"], m.num_nodes, device=m.device,
                   inputs=[self.inv, x, y, m.scalar(alpha), m.scalar(beta), z])
+
+
+def rest_matrix(solver, h, robot_nodes):
+    """A_0 of the first robot: the step matrix at step h [s] assembled at the rest shape, on the
+    host (scipy BSR; only the first robot's blocks travel: a batch is block-diagonal)."""
+    m = solver.model
+    zero_v = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
+    tens = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=m.device)
+    solver.assemble(m.X, zero_v, m.X, tens, h, first=True)
+    return solver._scipy_matrix(block_rows=robot_nodes)
+
+
+class NodalRotations:
+    """R_i, one rotation per node: the polar factor of the volume-weighted sum of the rotations of
+    the tetrahedra around node i (the element rotations of the solver's last assembly, solver.rot)."""
+
+    def __init__(self, solver):
+        m = self.model = solver.model
+        N, dev = m.num_nodes, m.device
+        self.kernels = precond_kernels(m.scalar, m.scalar, 1)
+        self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
+        self.R = wp.zeros(N, dtype=m.mat33, device=dev)
+        self.R.assign(np.tile(np.eye(3), (N, 1, 1)).astype(m.np_dtype))
+        self.rot = solver.rot
+        # volume weights of order one (raw volumes ~1e-9 m^3 underflow the polar factor's tests in float32)
+        vol = m.vol.numpy().astype(np.float64)
+        self.weights = wp.array((vol / vol.mean()).astype(m.np_dtype), dtype=m.scalar, device=dev)
+
+    def update(self):
+        m, k = self.model, self.kernels
+        self.acc.zero_()
+        wp.launch(k["accumulate_rotations"], m.num_tets, device=m.device, inputs=[m.tets, self.weights, self.rot, self.acc])
+        wp.launch(k["nodal_rotations"], m.num_nodes, device=m.device, inputs=[self.acc, m.polar_iterations, self.R])
 
 
 def _robot_blocks(model):
@@ -155,7 +195,7 @@ class RotatedRestInverse:
         # columns per thread: enough threads (~2^18) to cover the card's latency, few atomics
         self.chunk = int(max(32, min(1024, -(-n * n * self.groups // (1 << 18)))))
         self.chunks = -(-n // self.chunk)
-        A0inv = self.dense_inverse(self._rest_matrix(solver)).astype(np.dtype(storage))
+        A0inv = self.dense_inverse(rest_matrix(solver, self.h, self.robot_nodes).toarray()).astype(np.dtype(storage))
         if product == "packed":
             T = self.packed_block = int(packed_block)
             nb = -(-n // T)
@@ -173,9 +213,8 @@ class RotatedRestInverse:
             rows = n
         del A0inv
         N, dev = m.num_nodes, m.device
-        self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
-        self.R = wp.zeros(N, dtype=m.mat33, device=dev)
-        self.R.assign(np.tile(np.eye(3), (N, 1, 1)).astype(m.np_dtype))
+        self.rotations = NodalRotations(solver)
+        self.R = self.rotations.R
         self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)  # the product A_0^{-1} R^T r, one vec3 per node
         if product == "gemm":
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
@@ -194,10 +233,6 @@ class RotatedRestInverse:
             self.fused_layout = LAYOUT_INTERLEAVED
             self._no_cg = (wp.zeros((1, NUM_SCALARS), dtype=m.scalar, device=dev), wp.zeros(1, dtype=wp.int32, device=dev))
         self.fused_PA, self.fused_Y = self.R, self.t2
-        self.rot = solver.rot
-        # volume weights of order one (raw volumes ~1e-9 m^3 underflow the polar factor's tests in float32)
-        vol = m.vol.numpy().astype(np.float64)
-        self.weights = wp.array((vol / vol.mean()).astype(m.np_dtype), dtype=m.scalar, device=dev)
         n3 = 3 * N
         self.operator = wla.LinearOperator((n3, n3), m.mat33, dev, self._matvec)
 
@@ -214,13 +249,7 @@ class RotatedRestInverse:
         return np.triu(inv) + np.triu(inv, 1).T
 
     def _rest_matrix(self, solver):
-        """A_0 of the first robot: the step matrix assembled at the rest shape, on the host."""
-        m = self.model
-        zero_v = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
-        tens = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=m.device)
-        solver.assemble(m.X, zero_v, m.X, tens, self.h, first=True)
-        # only the first robot's blocks travel to the host (a batch is block-diagonal)
-        return solver._scipy_matrix(block_rows=self.robot_nodes).toarray()
+        return rest_matrix(solver, self.h, self.robot_nodes).toarray()
 
     def dense(self):
         """A_0^{-1} as stored (n x n numpy array, the storage type), whichever the product's layout."""
@@ -237,10 +266,7 @@ class RotatedRestInverse:
 
     def update(self):
         """Nodal rotations from the element rotations of the last assembly (solver.rot)."""
-        m, k = self.model, self.kernels
-        self.acc.zero_()
-        wp.launch(k["accumulate_rotations"], m.num_tets, device=m.device, inputs=[m.tets, self.weights, self.rot, self.acc])
-        wp.launch(k["nodal_rotations"], m.num_nodes, device=m.device, inputs=[self.acc, m.polar_iterations, self.R])
+        self.rotations.update()
 
     def fused_product(self, S, F, tol_sq):
         """t2 = A_0^{-1} (R^T r) from the input the fused CG wrote (t1 or gemm_in), t2 zeroed by it where
@@ -280,16 +306,100 @@ class RotatedRestInverse:
                   inputs=[self.R, self.t2, y, m.scalar(alpha), m.scalar(beta), z])
 
 
-def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float32", product="auto"):
+class RotatedTwoLevel:
+    """z = D^{-1} r + R V Lambda^{-1} V^T R^T r (see the module docstring), for a step of h seconds.
+
+    Args:
+        solver: the ImplicitEuler whose model and buffers it uses.
+        h: the time step [s] A_0 is built for.
+        coarse_modes: k, the number of softest modes of A_0 in the coarse space (computed once on
+            the host by shift-invert Lanczos, scipy eigsh), shared by the robots of a batch.
+        blocks: (robots, nodes per robot) when the caller has checked the batch already.
+        tile: (robots, columns, inner) of one thread block's tile in the two products
+            [R^T r_1 ... R^T r_B]^T V and its result times Lambda^{-1} V^T (Warp tile gemm).
+    """
+
+    name = "rotated-two-level"
+    fused_layout = LAYOUT_NODES
+
+    def __init__(self, solver, h, *, coarse_modes=64, blocks=None, tile=(16, 64, 32), block_dim=128):
+        m = self.model = solver.model
+        blocks = _robot_blocks(m) if blocks is None else blocks
+        if blocks is None:
+            raise ModelError("the rotated-two-level preconditioner needs every robot of a batch to have the same "
+                             "mesh and fixed nodes; use preconditioner='block-jacobi' for mixed batches")
+        self.num_robots, self.robot_nodes = blocks
+        n = 3 * self.robot_nodes
+        k = int(coarse_modes)
+        if not 1 <= k < n:
+            raise ModelError(f"coarse_modes must be between 1 and {n - 1} (the DOFs of a robot, less one); got {k}")
+        self.h, self.coarse_modes = float(h), k
+        A0 = rest_matrix(solver, self.h, self.robot_nodes).tocsc()
+        lam, V = spla.eigsh(A0, k=k, sigma=0.0, which="LM")
+        if np.any(lam <= 0):
+            raise ModelError("the rest-shape step matrix is not positive definite; check the material and the fixed "
+                             "nodes")
+        self.eigenvalues = lam
+        dev, N, B = m.device, m.num_nodes, self.num_robots
+        self.jacobi = BlockJacobi(solver)
+        self.rotations = NodalRotations(solver)
+        self.R = self.rotations.R
+        self.kernels = self.rotations.kernels
+        self.V = wp.array(V.astype(m.np_dtype), dtype=m.scalar, device=dev)  # n x k
+        self.W = wp.array((V / lam).T.astype(m.np_dtype), dtype=m.scalar, device=dev)  # Lambda^{-1} V^T, k x n
+        self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)  # R^T r, robot b's as row b of a B x n matrix
+        self.gemm_rows = self.gemm_in.view(m.scalar).reshape((B, n))
+        self.coarse = wp.zeros((B, k), dtype=m.scalar, device=dev)
+        self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)  # V Lambda^{-1} V^T R^T r
+        self.t2_rows = self.t2.view(m.scalar).reshape((B, n))
+        self.tile = tuple(int(t) for t in tile)
+        self.block_dim = int(block_dim)
+        self.gemm = tile_gemm_kernel(m.scalar, *self.tile)
+        self.fused_PA, self.fused_Y = self.R, self.t2
+        self.fused_PB, self.fused_YB = self.jacobi.inv, None  # D^{-1} times the fused CG's own residual
+        self.operator = wla.LinearOperator((3 * N, 3 * N), m.mat33, dev, self._matvec)
+
+    def update(self):
+        """Block Jacobi of the new matrix and the nodal rotations of the last assembly."""
+        self.jacobi.update()
+        self.rotations.update()
+
+    def _coarse(self):
+        m, B, n, k = self.model, self.num_robots, 3 * self.robot_nodes, self.coarse_modes
+        tm, tn, tk = self.tile
+        wp.launch_tiled(self.gemm, dim=[-(-B // tm), -(-k // tn)], block_dim=self.block_dim, device=m.device,
+                        inputs=[self.gemm_rows, self.V, -(-n // tk), self.coarse])
+        wp.launch_tiled(self.gemm, dim=[-(-B // tm), -(-n // tn)], block_dim=self.block_dim, device=m.device,
+                        inputs=[self.coarse, self.W, -(-k // tk), self.t2_rows])
+
+    def fused_product(self, S, F, tol_sq):
+        """t2 = V Lambda^{-1} V^T (R^T r) from the input the fused CG wrote (gemm_in); the robot
+        step is left to the CG (False)."""
+        self._coarse()
+        return False
+
+    def _matvec(self, x, y, z, alpha, beta):
+        m, kk = self.model, self.kernels
+        wp.launch(kk["rotate_transpose_nodes"], m.num_nodes, device=m.device, inputs=[self.R, x, self.gemm_in])
+        self._coarse()
+        wp.launch(kk["two_level_axpby"], m.num_nodes, device=m.device,
+                  inputs=[self.jacobi.inv, x, self.R, self.t2, y, m.scalar(alpha), m.scalar(beta), z])
+
+
+def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float32", product="auto",
+                        coarse_modes=64):
     """The preconditioner `name` (one of PRECONDITIONERS) for `solver` at step h [s].
 
     "auto" takes the rotated rest inverse where every robot has at most `dense_max_dofs`
     DOFs and a batch shares one mesh, block Jacobi otherwise. `product`: the rotated rest
-    inverse's dense product (RotatedRestInverse)."""
+    inverse's dense product (RotatedRestInverse); `coarse_modes`: the two-level one's coarse
+    space (RotatedTwoLevel)."""
     if name not in PRECONDITIONERS:
         raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {name!r}")
     if name == "block-jacobi":
         return BlockJacobi(solver)
+    if name == "rotated-two-level":
+        return RotatedTwoLevel(solver, h, coarse_modes=coarse_modes)
     blocks = _robot_blocks(solver.model)
     if name == "auto" and (blocks is None or 3 * blocks[1] > dense_max_dofs):
         log.info("warp-cg: block-Jacobi preconditioner (%s)",
