@@ -6,9 +6,9 @@ for `--steps` implicit steps, on the CPU (scipy sparse LU, exact) and on CUDA
 (each of `--solvers` at a tight tolerance), in float64 and float32. Prints the relative
 difference of the final positions: targets 1e-9 (float64) and 1e-4 (float32). Against the
 float64 LU reference a float32 run also carries float32's own error (on the CPU with an exact LU
-of the float32 matrix, 2.6e-4 after 100 steps on the SoftRobots trunk: the step matrix's
-condition number, 2e6-6e6, times float32's rounding of it), so with `--same-on-cpu` the same
-solver, dtype and tolerance also run on the CPU and the device is compared with that too.
+of the float32 matrix, 2.6e-4 after 100 steps on the SoftRobots trunk, from the element kernels'
+float32 arithmetic: BENCHMARKS.md), so with `--same-on-cpu` the same solver, dtype and tolerance
+also run on the CPU and the device is compared with that too.
 
     python scripts/check_cuda.py [--steps 100] [--tol64 1e-14] [--tol32 1e-6] [--solvers warp-cg fused-cg]
 """

@@ -74,7 +74,7 @@ class FusedCG:
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         layout = self.P.fused_layout
         RB = self.P.kernels["vecRB"]._length_ if layout == LAYOUT_INTERLEAVED else 1
-        two_terms = getattr(self.P, "fused_PB", None) is not None
+        two_terms = self.P.fused_PB is not None
         self.kernels = cg_kernels(m.scalar, layout, RB, matvec, two_terms)
         z = lambda: wp.zeros(N, dtype=m.vec3, device=dev)
         self.r, self.w, self.p, self.s = z(), z(), z(), z()
@@ -91,11 +91,12 @@ class FusedCG:
             self.PB = self.P.fused_PB
             self.YB = self.r if self.P.fused_YB is None else self.P.fused_YB
         # the product's output (zeroed where it accumulates) and input, in the preconditioner's layout
-        self.y = getattr(self.P, "t2", empty_v)
-        self.inp_flat = getattr(self.P, "t1_flat", empty_s)
-        self.inp_nodes = getattr(self.P, "gemm_in", empty_v)
-        self.nodes_per_robot = getattr(self.P, "robot_nodes", N)
-        self.groups = getattr(self.P, "groups", 1)
+        io = self.P.fused_buffers()
+        self.y = io.get("y", empty_v)
+        self.inp_flat = io.get("inp_flat", empty_s)
+        self.inp_nodes = io.get("inp_nodes", empty_v)
+        self.nodes_per_robot = io.get("nodes_per_robot", N)
+        self.groups = io.get("groups", 1)
 
     def _launch_nodes(self, name, inputs, items=None):
         """Launch a per-node (or per-`items`) kernel in whole thread blocks of block_dim."""

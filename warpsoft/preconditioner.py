@@ -28,9 +28,11 @@ iterations, against 1100-1300 for Jacobi. Its cost is one dense product per iter
 
 Each object exposes `operator` (a warp.optim.linear.LinearOperator for CG's `M`),
 `update()`, launched after every assembly, and what the fused CG (warpsoft.fused_cg) needs:
-`fused_layout` (where its input R^T r goes, kernels/cg.py), `fused_PA`/`fused_Y` (u_i =
-PA_i Y_i is the preconditioned residual at node i) and `fused_product(S, F, tol_sq)`. None
-of them synchronises with the host, so all can be captured in a CUDA graph.
+`fused_layout` (where its input R^T r goes, kernels/cg.py), `fused_PA`/`fused_Y` and
+`fused_PB`/`fused_YB` (u_i = PA_i Y_i + PB_i YB_i is the preconditioned residual at node i; a
+Y of None is the CG's own residual, a PB of None no second term), `fused_buffers()` (the
+product's input and output arrays) and `fused_product(S, F, tol_sq)`. None of them
+synchronises with the host, so all can be captured in a CUDA graph.
 """
 from __future__ import annotations
 
@@ -58,6 +60,7 @@ class BlockJacobi:
 
     name = "block-jacobi"
     fused_layout = LAYOUT_NONE
+    fused_PB = fused_YB = None
 
     def __init__(self, solver):
         m = solver.model
@@ -68,6 +71,10 @@ class BlockJacobi:
         n3 = 3 * m.num_nodes
         self.operator = wla.LinearOperator((n3, n3), m.mat33, m.device, self._matvec)
         self.fused_PA, self.fused_Y = self.inv, None  # u = D^{-1} r (Y: the fused CG's own residual)
+
+    def fused_buffers(self):
+        """No product, no buffers."""
+        return {}
 
     def fused_product(self, S, F, tol_sq):
         """Nothing to launch: u = D^{-1} r is read on the fly by the fused CG (False: it takes
@@ -162,6 +169,7 @@ class RotatedRestInverse:
     """
 
     name = "rotated-rest-inverse"
+    fused_PB = fused_YB = None
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
                  tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32):
@@ -268,6 +276,14 @@ class RotatedRestInverse:
         """Nodal rotations from the element rotations of the last assembly (solver.rot)."""
         self.rotations.update()
 
+    def fused_buffers(self):
+        """The product's output t2 (zeroed by the fused CG where it accumulates) and input, for
+        the fused CG's kernels (kernels/cg.py: y, inp_flat or inp_nodes, nodes_per_robot, groups)."""
+        io = dict(y=self.t2, nodes_per_robot=self.robot_nodes, groups=self.groups)
+        if self.product == "gemm":
+            return dict(io, inp_nodes=self.gemm_in)
+        return dict(io, inp_flat=self.t1_flat)
+
     def fused_product(self, S, F, tol_sq):
         """t2 = A_0^{-1} (R^T r) from the input the fused CG wrote (t1 or gemm_in), t2 zeroed by it where
         the product accumulates. gemv and packed also take the CG's robot step (True)."""
@@ -371,6 +387,10 @@ class RotatedTwoLevel:
                         inputs=[self.gemm_rows, self.V, -(-n // tk), self.coarse])
         wp.launch_tiled(self.gemm, dim=[-(-B // tm), -(-n // tn)], block_dim=self.block_dim, device=m.device,
                         inputs=[self.coarse, self.W, -(-k // tk), self.t2_rows])
+
+    def fused_buffers(self):
+        """The coarse product's output t2 and input gemm_in (see RotatedRestInverse.fused_buffers)."""
+        return dict(y=self.t2, inp_nodes=self.gemm_in, nodes_per_robot=self.robot_nodes, groups=1)
 
     def fused_product(self, S, F, tol_sq):
         """t2 = V Lambda^{-1} V^T (R^T r) from the input the fused CG wrote (gemm_in); the robot
