@@ -90,7 +90,8 @@ def try_measure(sim, u, steps, label):
     try:
         return measure(sim, u, steps)
     except Exception as e:  # noqa: BLE001 - reported and skipped, by design
-        print(f"| {label} | failed: {type(e).__name__}: {str(e).splitlines()[0][:200]} |", flush=True)
+        first_line = (str(e).splitlines() or [""])[0]  # MemoryError, say, has no message
+        print(f"| {label} | failed: {type(e).__name__}: {first_line[:200]} |", flush=True)
         return None
 
 
@@ -251,7 +252,7 @@ def main(argv=None):
                     floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                     P = sim.solver.preconditioner
                     pre = P.name if P else sim.solver.linear_solver
-                    product = getattr(P, "product", f"k={getattr(P, 'coarse_modes', '-')}")
+                    product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,
