@@ -196,6 +196,26 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k):
     return tile_gemm
 
 
+@functools.lru_cache(maxsize=None)
+def row_dot_kernel(scalar):
+    """C[b, j] = sum_i W[j, i] X[b, i]: one thread block per (row j of W, row b of X), its threads
+    striding over i and summing in shared memory (launch dims (rows of W, rows of X, block_dim)).
+    The two-level preconditioner's restriction V^T (R^T r) for few robots, where a tile gemm would
+    leave the inner dimension (all DOFs of a robot) to one thread block."""
+
+    @wp.kernel(module="unique")
+    def row_dot(W: wp.array2d(dtype=scalar), X: wp.array2d(dtype=scalar), C: wp.array2d(dtype=scalar)):
+        j, b, lane = wp.tid()
+        acc = scalar(0.0)
+        for i in range(lane, W.shape[1], wp.block_dim()):
+            acc = acc + W[j, i] * X[b, i]
+        t = wp.tile_sum(wp.tile(acc))
+        if lane == 0:
+            C[b, j] = t[0]
+
+    return row_dot
+
+
 @wp.kernel(module="unique")
 def invert_diagonal_blocks(values: wp.array(dtype=Any), diag: wp.array(dtype=wp.int32), out: wp.array(dtype=Any)):
     """Block Jacobi: out_i = inverse of the diagonal block values[diag[i]] (one thread per node)."""

@@ -122,12 +122,13 @@ def robot_for(key):
     return generated_trunk(resolution=res)
 
 
-def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),)):
+def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),), two_level=()):
     """(linear solver, preconditioner, dense product, graph, fused-cg options) compared for one robot: on the CPU its
     default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
     robot is small enough, the rotated rest inverse, each replayed as a graph or launched from
     Python, and the rotated rest inverse's packed (upper-triangle) product in a graph; fused-cg
-    with each of them in a graph, for each of `fused` ((cg_unroll, cg_matvec, cg_block_dim) options)."""
+    with each of them in a graph, for each of `fused` ((cg_unroll, cg_matvec, cg_block_dim) options),
+    and with the two-level preconditioner for each of `two_level` (coarse_modes, any robot size)."""
     if wp.get_device(device).is_cpu:
         return [("scipy-lagged-lu", "-", "-", False, None)]
     dense = dofs <= dense_max_dofs
@@ -142,6 +143,7 @@ def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),)):
             out += [("fused-cg", "block-jacobi", "-", True, f)]
             if dense:
                 out += [("fused-cg", "rotated-rest-inverse", p, True, f) for p in ("gemv", "packed")]
+            out += [("fused-cg", "rotated-two-level", f"k={k}", True, f) for k in two_level]
     return out
 
 
@@ -158,7 +160,7 @@ def main(argv=None):
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
                     help="the batches' dense preconditioner products compared on CUDA")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
-                    help="batches: also the rotated-two-level preconditioner with these coarse_modes")
+                    help="also the rotated-two-level preconditioner with these coarse_modes (fused-cg)")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
                     help="the CG implementations compared on CUDA")
     ap.add_argument("--unroll", type=int, nargs="*", default=[2],
@@ -189,10 +191,12 @@ def main(argv=None):
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
             for solver, pre, product, graph, f in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs,
-                                                           a.solvers, fused):
+                                                           a.solvers, fused, a.two_level):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
-                    preconditioner_product=product if product != "-" else "auto")
+                    preconditioner_product=product if product in ("gemv", "packed") else "auto")
+                if pre == "rotated-two-level":
+                    opts.update(coarse_modes=int(product[2:]))
                 if f is not None:
                     opts.update(cg_unroll=f[0], cg_matvec=f[1], cg_block_dim=f[2])
                 fcfg = "-" if f is None else " ".join(map(str, f))

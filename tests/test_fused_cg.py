@@ -158,6 +158,24 @@ def test_mixed_batch_with_fused_cg_matches_runs_alone(device, matvec):
         assert np.abs(part.positions[-1] - a.positions[-1]).max() <= 1e-8 * d
 
 
+@pytest.mark.parametrize("gemm_min_robots", [1, 16])
+def test_two_level_coarse_product_matches_numpy(device, gemm_min_robots):
+    """The coarse term V Lambda^{-1} V^T x of each robot of a batch, by the tile gemm (1) or the
+    per-mode reductions (16), against numpy."""
+    from warpsoft.preconditioner import RotatedTwoLevel
+
+    joined, _ = batch([beam() for _ in range(3)])
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg")
+    P = RotatedTwoLevel(sim.solver, sim.dt, coarse_modes=20, gemm_min_robots=gemm_min_robots)
+    assert P.restrict_by_rows is (gemm_min_robots > 3)
+    X = np.random.default_rng(5).normal(size=(3, 3 * beam().num_nodes))
+    P.gemm_in.assign(X.reshape(-1, 3))
+    P._coarse()
+    V = P.V.numpy()
+    want = (X @ V / P.eigenvalues) @ V.T
+    np.testing.assert_allclose(P.t2.numpy().reshape(3, -1), want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+
+
 @pytest.mark.parametrize("solver", ["fused-cg", "warp-cg"])
 def test_two_level_batch_matches_runs_alone(device, solver):
     """A batch of one mesh with the two-level preconditioner (coarse space shared, built from robot

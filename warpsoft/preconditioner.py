@@ -45,7 +45,8 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, tile_gemm_kernel
+from kernels.precond import (invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
+                             tile_gemm_kernel)
 
 from .errors import ModelError
 
@@ -333,12 +334,16 @@ class RotatedTwoLevel:
         blocks: (robots, nodes per robot) when the caller has checked the batch already.
         tile: (robots, columns, inner) of one thread block's tile in the two products
             [R^T r_1 ... R^T r_B]^T V and its result times Lambda^{-1} V^T (Warp tile gemm).
+        gemm_min_robots: below this many robots the restriction V^T R^T r runs as one thread
+            block per (mode, robot) reduction (kernels/precond.py row_dot) instead of the tile gemm.
+        block_dim: threads per block of those kernels.
     """
 
     name = "rotated-two-level"
     fused_layout = LAYOUT_NODES
 
-    def __init__(self, solver, h, *, coarse_modes=64, blocks=None, tile=(16, 64, 32), block_dim=128):
+    def __init__(self, solver, h, *, coarse_modes=64, blocks=None, tile=(16, 64, 32), block_dim=128,
+                 gemm_min_robots=16):
         m = self.model = solver.model
         blocks = _robot_blocks(m) if blocks is None else blocks
         if blocks is None:
@@ -362,6 +367,10 @@ class RotatedTwoLevel:
         self.R = self.rotations.R
         self.kernels = self.rotations.kernels
         self.V = wp.array(V.astype(m.np_dtype), dtype=m.scalar, device=dev)  # n x k
+        self.restrict_by_rows = B < int(gemm_min_robots)
+        if self.restrict_by_rows:
+            self.Vt = wp.array(np.ascontiguousarray(V.T).astype(m.np_dtype), dtype=m.scalar, device=dev)  # k x n
+            self.row_dot = row_dot_kernel(m.scalar)
         self.W = wp.array((V / lam).T.astype(m.np_dtype), dtype=m.scalar, device=dev)  # Lambda^{-1} V^T, k x n
         self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)  # R^T r, robot b's as row b of a B x n matrix
         self.gemm_rows = self.gemm_in.view(m.scalar).reshape((B, n))
@@ -383,8 +392,13 @@ class RotatedTwoLevel:
     def _coarse(self):
         m, B, n, k = self.model, self.num_robots, 3 * self.robot_nodes, self.coarse_modes
         tm, tn, tk = self.tile
-        wp.launch_tiled(self.gemm, dim=[-(-B // tm), -(-k // tn)], block_dim=self.block_dim, device=m.device,
-                        inputs=[self.gemm_rows, self.V, -(-n // tk), self.coarse])
+        if self.restrict_by_rows:
+            bd = 1 if m.device.is_cpu else self.block_dim
+            wp.launch(self.row_dot, (k, B, bd), block_dim=bd, device=m.device,
+                      inputs=[self.Vt, self.gemm_rows, self.coarse])
+        else:
+            wp.launch_tiled(self.gemm, dim=[-(-B // tm), -(-k // tn)], block_dim=self.block_dim, device=m.device,
+                            inputs=[self.gemm_rows, self.V, -(-n // tk), self.coarse])
         wp.launch_tiled(self.gemm, dim=[-(-B // tm), -(-n // tn)], block_dim=self.block_dim, device=m.device,
                         inputs=[self.coarse, self.W, -(-k // tk), self.t2_rows])
 
