@@ -30,10 +30,15 @@ import warpsoft as ws
 from bench_step import generated_trunk
 
 
-def cg_iterations(A, b, apply):
+MAX_ITERATIONS = 5000
+
+
+def cg_iterations(A, b, apply, maxiter=MAX_ITERATIONS):
+    """Iterations of scipy's CG with the preconditioner `apply` to a relative residual of 1e-6
+    (maxiter if it stops there unconverged)."""
     count = [0]
     M = spla.LinearOperator(A.shape, matvec=apply)
-    spla.cg(A, b, rtol=1e-6, atol=0.0, maxiter=5000, M=M, callback=lambda _: count.__setitem__(0, count[0] + 1))
+    spla.cg(A, b, rtol=1e-6, atol=0.0, maxiter=maxiter, M=M, callback=lambda _: count.__setitem__(0, count[0] + 1))
     return count[0]
 
 

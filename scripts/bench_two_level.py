@@ -24,7 +24,7 @@ import warpsoft as ws
 from warpsoft.preconditioner import rest_matrix
 
 from bench_gpu import equilibrium_positions, robot_for
-from bench_preconditioner import cg_iterations, nodal_rotations
+from bench_preconditioner import MAX_ITERATIONS, cg_iterations, nodal_rotations
 
 
 def main(argv=None):
@@ -63,7 +63,8 @@ def main(argv=None):
             for k in a.coarse:
                 V, li = vec[:, :k], 1.0 / lam[:k]
                 its.append(cg_iterations(A, b, lambda x: Dinv @ x + Rb @ (V @ (li * (V.T @ (Rb.T @ x))))))
-            print(f"| ~{key} | {n} | {i} | " + " | ".join(map(str, its)) + " |", flush=True)
+            cells = [f">= {k} (cap)" if k >= MAX_ITERATIONS else str(k) for k in its]
+            print(f"| ~{key} | {n} | {i} | " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":
