@@ -52,7 +52,8 @@ def main():
     u = np.full(robot.num_cables, 0.05)
     print("| solver | preconditioner | (CG iterations, launches) of 3 steps | launches per iteration |")
     print("| --- | --- | --- | --- |")
-    for solver, pre in [(s, p) for s in ("warp-cg", "fused-cg") for p in ("block-jacobi", "rotated-rest-inverse")]:
+    preconditioners = ("block-jacobi", "rotated-rest-inverse", "rotated-two-level")
+    for solver, pre in [(s, p) for s in ("warp-cg", "fused-cg") for p in preconditioners]:
         sim = ws.Simulator(robot, dt=0.01, linear_solver=solver, preconditioner=pre, tol=1e-6,
                            initial_positions=q, graph=False, cg_unroll=1)
         for _ in range(2):
