@@ -72,8 +72,9 @@ class FusedCG:
         # the robot of each nonzero block (its row's), for the per-block matvec
         self.nonzero_robot = wp.array(robot[m.block_row.numpy()].astype(np.int32), dtype=wp.int32, device=dev)
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
+        io = self.P.fused_buffers()  # the product's input and output, in the preconditioner's layout
         layout = self.P.fused_layout
-        RB = self.P.kernels["vecRB"]._length_ if layout == LAYOUT_INTERLEAVED else 1
+        RB = io.get("robots_per_group", 1) if layout == LAYOUT_INTERLEAVED else 1
         two_terms = self.P.fused_PB is not None
         self.kernels = cg_kernels(m.scalar, layout, RB, matvec, two_terms)
         z = lambda: wp.zeros(N, dtype=m.vec3, device=dev)
@@ -90,8 +91,7 @@ class FusedCG:
         if two_terms:
             self.PB = self.P.fused_PB
             self.YB = self.r if self.P.fused_YB is None else self.P.fused_YB
-        # the product's output (zeroed where it accumulates) and input, in the preconditioner's layout
-        io = self.P.fused_buffers()
+        # the product's output (zeroed by the CG where it accumulates) and input
         self.y = io.get("y", empty_v)
         self.inp_flat = io.get("inp_flat", empty_s)
         self.inp_nodes = io.get("inp_nodes", empty_v)

@@ -199,6 +199,7 @@ class RotatedRestInverse:
         self.h = float(h)
         self.storage = storage
         RB = min(self.num_robots, 8) if robots_per_thread is None else int(robots_per_thread)
+        self.robots_per_thread = RB
         self.kernels = precond_kernels(m.scalar, pscalar, RB)
         self.groups = (self.num_robots + RB - 1) // RB
         # columns per thread: enough threads (~2^18) to cover the card's latency, few atomics
@@ -279,8 +280,10 @@ class RotatedRestInverse:
 
     def fused_buffers(self):
         """The product's output t2 (zeroed by the fused CG where it accumulates) and input, for
-        the fused CG's kernels (kernels/cg.py: y, inp_flat or inp_nodes, nodes_per_robot, groups)."""
-        io = dict(y=self.t2, nodes_per_robot=self.robot_nodes, groups=self.groups)
+        the fused CG's kernels (kernels/cg.py: y, inp_flat or inp_nodes, nodes_per_robot, groups and
+        robots_per_group, the robots interleaved in one entry of t1)."""
+        io = dict(y=self.t2, nodes_per_robot=self.robot_nodes, groups=self.groups,
+                  robots_per_group=self.robots_per_thread)
         if self.product == "gemm":
             return dict(io, inp_nodes=self.gemm_in)
         return dict(io, inp_flat=self.t1_flat)
