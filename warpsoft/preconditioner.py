@@ -23,8 +23,9 @@ iterations, against 1100-1300 for Jacobi. Its cost is one dense product per iter
     "rotated-two-level": z = D^{-1} r + R V Lambda^{-1} V^T R^T r, block Jacobi plus a coarse
     correction on the k softest modes of A_0 (A_0 V = V Lambda), turned like the rest inverse:
     4 n k flops per iteration instead of the dense inverse's 2 n^2, for 2-4 times its iterations
-    (scripts/bench_preconditioner.py): meant for batches, where the dense product's arithmetic
-    is what bounds the step.
+    (scripts/bench_preconditioner.py), and 3.6-18 times fewer iterations than block Jacobi on the
+    20k- and 100k-tet trunks (scripts/bench_two_level.py): meant for robots above the dense
+    inverse's size, where block Jacobi's iterations dominate.
 
 Each object exposes `operator` (a warp.optim.linear.LinearOperator for CG's `M`),
 `update()`, launched after every assembly, and what the fused CG (warpsoft.fused_cg) needs:
