@@ -94,11 +94,14 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
             wp.atomic_add(S, b, col, v)
 
     @wp.func
-    def block_robot(item_robot: wp.array(dtype=wp.int32), blk: int, num_items: int):
-        # (robot of the thread block's last item (node or nonzero), whether the whole block lies in it)
+    def thread_item(item_robot: wp.array(dtype=wp.int32), blk: int, lane: int, num_items: int):
+        # (the thread's item p (node or nonzero), its robot b (the last item's past the end), whether
+        # the thread block's items all lie in one robot)
         bd = wp.block_dim()
-        b1 = item_robot[wp.min(blk * bd + bd - 1, num_items - 1)]
-        return b1, item_robot[wp.min(blk * bd, num_items - 1)] == b1
+        p = blk * bd + lane
+        last = num_items - 1
+        uniform = item_robot[wp.min(blk * bd, last)] == item_robot[wp.min(blk * bd + bd - 1, last)]
+        return p, item_robot[wp.min(p, last)], uniform
 
     @wp.func
     def precond_at(i: int, PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33),
@@ -158,12 +161,10 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
                 groups: int, num_nodes: int, inp_flat: wp.array(dtype=scalar), inp_nodes: wp.array(dtype=vec3)):
         # r = b - A x, b.b, r.r and the preconditioner's first input (one thread per node)
         blk, lane = wp.tid()
-        p = blk * wp.block_dim() + lane
-        b, uniform = block_robot(node_robot, blk, num_nodes)
+        p, b, uniform = thread_item(node_robot, blk, lane, num_nodes)
         bb = scalar(0.0)
         rr = scalar(0.0)
         if p < num_nodes:
-            b = node_robot[p]
             acc = rhs[p]
             for k in range(offsets[p], offsets[p + 1]):
                 acc = acc - values[k] * x[columns[k]]
@@ -189,11 +190,9 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
         # the recurrences of one iteration (one thread per node; a converged robot, or any robot once
         # max_iterations are done, stays as it is)
         blk, lane = wp.tid()
-        p = blk * wp.block_dim() + lane
-        b, uniform = block_robot(node_robot, blk, num_nodes)
+        p, b, uniform = thread_item(node_robot, blk, lane, num_nodes)
         rr = scalar(0.0)
         if p < num_nodes:
-            b = node_robot[p]
             u = precond_at(p, PA, Y, PB, YB)
             rp = r[p]
             wk = w[p]
@@ -240,12 +239,10 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
         # w = A u (u = PA Y), gamma = r.u, delta = w.u; thread 0 counts the iteration (if a robot was
         # running before it) and sets the loop condition (robots still running and iterations left)
         blk, lane = wp.tid()
-        p = blk * wp.block_dim() + lane
-        b, uniform = block_robot(node_robot, blk, num_nodes)
+        p, b, uniform = thread_item(node_robot, blk, lane, num_nodes)
         ru = scalar(0.0)
         wu = scalar(0.0)
         if p < num_nodes:
-            b = node_robot[p]
             acc = vec3()
             for k in range(offsets[p], offsets[p + 1]):
                 j = columns[k]
@@ -262,18 +259,17 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
     @wp.kernel(module="unique")
     def cg_matvec_blocks(block_row: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                          values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
-                         PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3), r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), block_robot_id: wp.array(dtype=wp.int32),
+                         PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3), r: wp.array(dtype=vec3),
+                         w: wp.array(dtype=vec3), block_robot_id: wp.array(dtype=wp.int32),
                          S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
                          max_iterations: int, num_robots: int, num_blocks: int):
         # cg_matvec with one thread per nonzero block k = (i, j): w_i += A_k u_j (w zeroed by
         # cg_update), delta += u_i . A_k u_j, and the diagonal block's thread adds gamma's r_i . u_i
         blk, lane = wp.tid()
-        k = blk * wp.block_dim() + lane
-        b, uniform = block_robot(block_robot_id, blk, num_blocks)
+        k, b, uniform = thread_item(block_robot_id, blk, lane, num_blocks)
         ru = scalar(0.0)
         wu = scalar(0.0)
         if k < num_blocks:
-            b = block_robot_id[k]
             i = block_row[k]
             j = columns[k]
             t = values[k] * precond_at(j, PA, Y, PB, YB)

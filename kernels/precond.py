@@ -135,6 +135,15 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
     vecRB = wp.types.vector(RB, scalar)
     robot_step = robot_step_func(scalar)
 
+    @wp.func
+    def add_to_group(out: wp.array(dtype=scalar), acc: vecRB, g: int, num_robots: int, n: int, i: int):
+        # out[b n + i] += acc[q] for the robots b = g RB + q of group g (DOF i < n only)
+        if i < n:
+            for q in range(RB):
+                b = g * RB + q
+                if b < num_robots:
+                    wp.atomic_add(out, b * n + i, acc[q])
+
     @wp.kernel(module="unique")
     def packed_symmetric_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
                                block_col: wp.array(dtype=wp.int32), x: wp.array(dtype=vecRB), n: int,
@@ -152,23 +161,13 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
         acc = vecRB()
         for r in range(T):
             acc = acc + scalar(a[r, c]) * x[(I * T + r) * groups + g]
-        j = J * T + c
-        if j < n:
-            for q in range(RB):
-                b = g * RB + q
-                if b < num_robots:
-                    wp.atomic_add(out, b * n + j, acc[q])
+        add_to_group(out, acc, g, num_robots, n, J * T + c)
         if I != J:
             acc2 = vecRB()
             for t in range(T):
                 cc = (t + c) % T
                 acc2 = acc2 + scalar(a[c, cc]) * x[(J * T + cc) * groups + g]
-            i = I * T + c
-            if i < n:
-                for q in range(RB):
-                    b = g * RB + q
-                    if b < num_robots:
-                        wp.atomic_add(out, b * n + i, acc2[q])
+            add_to_group(out, acc2, g, num_robots, n, I * T + c)
 
     return packed_symmetric_apply
 

@@ -69,8 +69,8 @@ class FusedCG:
         self.num_robots = len(node_offsets) - 1
         robot = np.repeat(np.arange(self.num_robots), np.diff(node_offsets))
         self.node_robot = wp.array(robot.astype(np.int32), dtype=wp.int32, device=dev)
-        # the robot of each nonzero block (its row's), for the per-block matvec
-        self.nonzero_robot = wp.array(robot[m.block_row.numpy()].astype(np.int32), dtype=wp.int32, device=dev)
+        if matvec == MATVEC_BLOCKS:  # the robot of each nonzero block (its row's)
+            self.nonzero_robot = wp.array(robot[m.block_row.numpy()].astype(np.int32), dtype=wp.int32, device=dev)
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         io = self.P.fused_buffers()  # the product's input and output, in the preconditioner's layout
         layout = self.P.fused_layout

@@ -93,6 +93,16 @@ class BlockJacobi:
                   inputs=[self.inv, x, y, m.scalar(alpha), m.scalar(beta), z])
 
 
+def _same_mesh_blocks(model, blocks, name):
+    """(robots, nodes per robot) of a batch whose robots share one mesh (`blocks` when the caller
+    has checked already), or a ModelError naming preconditioner `name`."""
+    blocks = _robot_blocks(model) if blocks is None else blocks
+    if blocks is None:
+        raise ModelError(f"the {name} preconditioner needs every robot of a batch to have the same "
+                         "mesh and fixed nodes; use preconditioner='block-jacobi' for mixed batches")
+    return blocks
+
+
 def rest_matrix(solver, h, robot_nodes):
     """A_0 of the first robot: the step matrix at step h [s] assembled at the rest shape, on the
     host (scipy BSR; only the first robot's blocks travel: a batch is block-diagonal)."""
@@ -176,11 +186,7 @@ class RotatedRestInverse:
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
                  tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32):
         m = self.model = solver.model
-        blocks = _robot_blocks(m) if blocks is None else blocks
-        if blocks is None:
-            raise ModelError("the rotated-rest-inverse preconditioner needs every robot of a batch to have the same "
-                             "mesh and fixed nodes; use preconditioner='block-jacobi' for mixed batches")
-        self.num_robots, self.robot_nodes = blocks
+        self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
         if storage not in ("float32", "float64"):
             raise ModelError(f"preconditioner storage must be 'float32' or 'float64'; got {storage!r}")
@@ -258,9 +264,6 @@ class RotatedRestInverse:
         if info != 0:
             raise ModelError(f"inverting the rest-shape step matrix failed (LAPACK potri info {info})")
         return np.triu(inv) + np.triu(inv, 1).T
-
-    def _rest_matrix(self, solver):
-        return rest_matrix(solver, self.h, self.robot_nodes).toarray()
 
     def dense(self):
         """A_0^{-1} as stored (n x n numpy array, the storage type), whichever the product's layout."""
@@ -349,11 +352,7 @@ class RotatedTwoLevel:
     def __init__(self, solver, h, *, coarse_modes=64, blocks=None, tile=(16, 64, 32), block_dim=128,
                  gemm_min_robots=16):
         m = self.model = solver.model
-        blocks = _robot_blocks(m) if blocks is None else blocks
-        if blocks is None:
-            raise ModelError("the rotated-two-level preconditioner needs every robot of a batch to have the same "
-                             "mesh and fixed nodes; use preconditioner='block-jacobi' for mixed batches")
-        self.num_robots, self.robot_nodes = blocks
+        self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
         k = int(coarse_modes)
         if not 1 <= k < n:
