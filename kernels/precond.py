@@ -173,13 +173,20 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
 
 
 @functools.lru_cache(maxsize=None)
-def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k):
+def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default"):
     """C = A B for dense row-major A (M x K) and B (K x N) of type `scalar`, one thread block per
     (tile_m x tile_n) tile of C, launched with wp.launch_tiled over (ceil(M/tile_m),
     ceil(N/tile_n)). Tiles that stick out of the arrays load zeros and store nothing, so no
     size need be a multiple of a tile. The batched preconditioner product P [x_1 ... x_B]: one
-    load of a tile of P serves tile_n robots from shared memory."""
+    load of a tile of P serves tile_n robots from shared memory.
+
+    precision: wp.tile_matmul's compute precision, "default" (the tiles' type) or "tf32"
+    (float32 only: tensor-core products of inputs rounded to TF32's 10-bit mantissa, float32
+    accumulation; on the CPU Warp computes in float32)."""
     TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
+    if precision not in ("default", "tf32"):
+        raise ValueError(f"tile gemm precision must be 'default' or 'tf32'; got {precision!r}")
+    TF32 = precision == "tf32"
 
     @wp.kernel(module="unique")
     def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
@@ -189,7 +196,10 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k):
         for k in range(k_tiles):
             a = wp.tile_load(A, shape=(TM, TK), offset=(i * TM, k * TK))
             b = wp.tile_load(B, shape=(TK, TN), offset=(k * TK, j * TN))
-            wp.tile_matmul(a, b, acc)
+            if wp.static(TF32):  # the argument must be a literal
+                wp.tile_matmul(a, b, acc, precision="tf32")
+            else:
+                wp.tile_matmul(a, b, acc)
         wp.tile_store(C, acc, offset=(i * TM, j * TN))
 
     return tile_gemm

@@ -122,6 +122,18 @@ def robot_for(key):
     return generated_trunk(resolution=res)
 
 
+def gemm_options(specs, dtype):
+    """RotatedRestInverse options (gemm_precision, tile, block_dim) of each "precision:MxNxK:threads"
+    in `specs`, those a `dtype` state can take (tf32 needs float32)."""
+    out = []
+    for spec in specs:
+        precision, tile, threads = spec.split(":")
+        if precision == "tf32" and dtype != "float32":
+            continue
+        out.append(dict(gemm_precision=precision, tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads)))
+    return out
+
+
 def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),), two_level=()):
     """(linear solver, preconditioner, dense product, graph, fused-cg options) compared for one robot: on the CPU its
     default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
@@ -159,6 +171,12 @@ def main(argv=None):
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
                     help="the batches' dense preconditioner products compared on CUDA")
+    ap.add_argument("--single-products", nargs="*", default=["-", "gemv", "packed"], choices=["-", "gemv", "packed"],
+                    help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
+                         "rotated rest inverse's products); --two-level adds the two-level ones")
+    ap.add_argument("--gemm", nargs="*", default=["default:64x64x32:128"],
+                    help="the batches' gemm products compared, as precision:robotsxDOFsxinner:threads "
+                         "(precision 'default' or 'tf32'; tf32 rows are skipped for float64)")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
                     help="also the rotated-two-level preconditioner with these coarse_modes (fused-cg)")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
@@ -192,6 +210,8 @@ def main(argv=None):
         for dtype in a.dtypes:
             for solver, pre, product, graph, f in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs,
                                                            a.solvers, fused, a.two_level):
+                if product in ("-", "gemv", "packed") and product not in a.single_products and solver != "scipy-lagged-lu":
+                    continue
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product in ("gemv", "packed") else "auto")
@@ -232,24 +252,26 @@ def main(argv=None):
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
                 # gemm: the stored inverse in the state's type (the tiled product needs one type)
-                configs = [(None, None, None, None)] if dev.is_cpu else [
-                    (solver, "rotated-rest-inverse", p, dtype if p == "gemm" else "float32")
-                    for solver in a.solvers for p in a.products] + [
-                    (solver, "rotated-two-level", k, None) for solver in a.solvers for k in a.two_level]
+                configs = [(None, None, None, None, {})] if dev.is_cpu else [
+                    (solver, "rotated-rest-inverse", p, dtype if p == "gemm" else "float32", g)
+                    for solver in a.solvers for p in a.products
+                    for g in (gemm_options(a.gemm, dtype) if p == "gemm" else [{}])] + [
+                    (solver, "rotated-two-level", k, None, {}) for solver in a.solvers for k in a.two_level]
                 opts = {} if dev.is_cpu else dict(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
-                for solver, pre, product, storage in configs:
+                for solver, pre, product, storage, pre_opts in configs:
                     if pre == "rotated-two-level":  # "product": its coarse_modes
-                        sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product)
+                        sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product,
+                                             preconditioner_options={})
                         sim.reset(positions=layout.join([q_eq] * B))
                     elif product is not None:
                         # the same simulator (model, batch) with another solver: new preconditioner, captures
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, preconditioner_product=product,
-                                             preconditioner_storage=storage)
+                                             preconditioner_storage=storage, preconditioner_options=pre_opts)
                         sim.reset(positions=layout.join([q_eq] * B))
-                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {product}")
+                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {product} {pre_opts}")
                     if got is None:
                         continue
                     ms, its, failed = got
@@ -257,6 +279,8 @@ def main(argv=None):
                     P = sim.solver.preconditioner
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
+                    if product == "gemm":
+                        product = f"gemm ({P.gemm_precision} {'x'.join(map(str, P.tile))}/{P.block_dim})"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,

@@ -273,3 +273,49 @@ def test_gemm_product_needs_equal_types_and_auto_picks_it_for_large_batches():
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=1).product == "gemv"
     single = ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg")
     assert RotatedRestInverse(single.solver, single.dt).product == "packed"
+
+
+def test_tf32_gemm_product_keeps_its_rounding_bound_and_cg_its_tolerance(device):
+    """gemm_precision="tf32" (tensor cores on CUDA; float32 on the CPU): the product z = R A_0^{-1}
+    R^T r is within the forward-error bound of TF32 inputs (unit roundoff 2^-11) with float32 sums,
+    |z - z_exact| <= 3e-3 |R| |A_0^{-1}| |R^T r| entry by entry, and a batch run with it reaches the
+    same positions as with the float32 product, every solve converged."""
+    joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
+    tensions = layout.join([[0.2], [0.1], [0.0], [0.3], [0.05]])
+    runs = {}
+    for precision in ("default", "tf32"):
+        sim = ws.Simulator(joined, dt=0.01, device=device, dtype="float32", linear_solver="fused-cg", tol=1e-6,
+                           preconditioner_product="gemm", preconditioner_storage="float32",
+                           preconditioner_options=dict(gemm_precision=precision, tile=(8, 8, 8), block_dim=32))
+        runs[precision] = sim.run(0.1, tensions=tensions)
+        assert sim.solver.unconverged_solves == 0
+    P = sim.solver.preconditioner
+    assert P.product == "gemm" and P.gemm_precision == "tf32"
+    m = sim.model
+    R = P.R.numpy().astype(np.float64)
+    r = np.random.default_rng(5).standard_normal((m.num_nodes, 3))
+    z = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
+    P.operator.matvec(wp.array(r, dtype=m.vec3, device=m.device), z, z, 1.0, 0.0)
+    A0inv = P.dense().astype(np.float64)
+    n = A0inv.shape[0] // 3
+    for b in range(5):
+        sl = layout.nodes(b)
+        rt = np.einsum("nji,nj->ni", R[sl], r[sl]).ravel()
+        exact = np.einsum("nij,nj->ni", R[sl], (A0inv @ rt).reshape(n, 3))
+        bound = np.einsum("nij,nj->ni", np.abs(R[sl]), (np.abs(A0inv) @ np.abs(rt)).reshape(n, 3))
+        assert np.all(np.abs(z.numpy()[sl] - exact) <= 3e-3 * bound + 1e-6 * np.abs(exact).max()), b
+    d = np.abs(runs["default"].positions[-1] - runs["default"].positions[0]).max()
+    assert np.abs(runs["tf32"].positions[-1] - runs["default"].positions[-1]).max() <= 1e-3 * d
+
+
+def test_gemm_precision_and_preconditioner_options_are_checked():
+    joined, _ = batch([beam() for _ in range(3)])
+    sim = ws.Simulator(joined, dt=0.01, linear_solver="fused-cg")
+    with pytest.raises(ModelError, match="needs a float32 state"):
+        RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm", gemm_precision="tf32")
+    with pytest.raises(ModelError, match="gemm_precision must be"):
+        RotatedRestInverse(sim.solver, sim.dt, gemm_precision="fp16")
+    with pytest.raises(ModelError, match=r"\['tiles'\] are not options of 'rotated-rest-inverse'"):
+        make_preconditioner("rotated-rest-inverse", sim.solver, sim.dt, options={"tiles": (8, 8, 8)})
+    with pytest.raises(ModelError, match="are not options of 'block-jacobi'; it takes none"):
+        make_preconditioner("block-jacobi", sim.solver, sim.dt, options={"tile": (8, 8, 8)})

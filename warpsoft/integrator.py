@@ -90,12 +90,16 @@ class ImplicitEuler:
             (warpsoft.preconditioner.RotatedTwoLevel).
         cg_matvec, cg_block_dim: of "fused-cg", its matrix product ("rows": a thread per node,
             "blocks": a thread per nonzero block) and its threads per block on CUDA.
+        preconditioner_options: further keyword arguments of the preconditioner's class
+            (warpsoft.preconditioner; e.g. {"gemm_precision": "tf32", "tile": (128, 128, 32),
+            "block_dim": 256} for RotatedRestInverse's gemm product). With preconditioner="auto"
+            they go to the rotated rest inverse only.
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
                  dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2, cg_matvec="rows",
-                 cg_block_dim=256, coarse_modes=64):
+                 cg_block_dim=256, coarse_modes=64, preconditioner_options=None):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -128,6 +132,7 @@ class ImplicitEuler:
         self.dense_max_dofs = int(dense_max_dofs)
         self.coarse_modes = int(coarse_modes)
         self.preconditioner_product = preconditioner_product
+        self.preconditioner_options = dict(preconditioner_options or {})
         self.preconditioner = None  # built by prepare(h) for warp-cg
         self._cg = {}  # check_every -> warp.optim.linear.CG functor
         self._fused = None  # the FusedCG of "fused-cg", built with the preconditioner
@@ -176,7 +181,8 @@ class ImplicitEuler:
                                                   dense_max_dofs=self.dense_max_dofs,
                                                   storage=self.preconditioner_storage,
                                                   product=self.preconditioner_product,
-                                                  coarse_modes=self.coarse_modes)
+                                                  coarse_modes=self.coarse_modes,
+                                                  options=self.preconditioner_options)
         self._cg = {}
         self._fused = None
 

@@ -37,6 +37,7 @@ synchronises with the host, so all can be captured in a CUDA graph.
 """
 from __future__ import annotations
 
+import inspect
 import logging
 
 import numpy as np
@@ -178,13 +179,20 @@ class RotatedRestInverse:
             [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric).
         packed_block: the block size of the packed product (its threads per block).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
+        block_dim: threads per block of the gemm product.
+        gemm_precision: the gemm product's arithmetic: "default" (the state's type) or "tf32"
+            (float32 states only: tensor-core products of TF32-rounded inputs, 10-bit mantissa,
+            float32 accumulation; on CUDA cards of compute capability 8.0 or higher, float32
+            elsewhere). It makes the preconditioner a few parts in 10^4 less exact, which CG
+            tolerates (its residual is the true one's recurrence): BENCHMARKS.md gives the
+            iterations it costs. Other products ignore it.
     """
 
     name = "rotated-rest-inverse"
     fused_PB = fused_YB = None
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
-                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32):
+                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32, gemm_precision="default"):
         m = self.model = solver.model
         self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
@@ -197,6 +205,9 @@ class RotatedRestInverse:
         if product == "gemm" and not same_type:
             raise ModelError(f"the gemm product needs the stored inverse in the state's type ({m.dtype}); "
                              f"got storage={storage!r}: pass storage={m.dtype!r} or product='gemv'")
+        if gemm_precision not in ("default", "tf32"):
+            raise ModelError(f"gemm_precision must be 'default' or 'tf32'; got {gemm_precision!r}")
+        self.gemm_precision = gemm_precision
         if product == "auto":
             if same_type and self.num_robots >= int(gemm_min_robots):
                 product = "gemm"
@@ -237,7 +248,10 @@ class RotatedRestInverse:
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
-            self.gemm = tile_gemm_kernel(m.scalar, *self.tile)
+            if gemm_precision == "tf32" and m.dtype != "float32":
+                raise ModelError(f"gemm_precision='tf32' needs a float32 state; got {m.dtype}: "
+                                 "use dtype='float32' or gemm_precision='default'")
+            self.gemm = tile_gemm_kernel(m.scalar, *self.tile, gemm_precision)
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
             self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
@@ -424,22 +438,36 @@ class RotatedTwoLevel:
 
 
 def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float32", product="auto",
-                        coarse_modes=64):
+                        coarse_modes=64, options=None):
     """The preconditioner `name` (one of PRECONDITIONERS) for `solver` at step h [s].
 
     "auto" takes the rotated rest inverse where every robot has at most `dense_max_dofs`
     DOFs and a batch shares one mesh, block Jacobi otherwise. `product`: the rotated rest
     inverse's dense product (RotatedRestInverse); `coarse_modes`: the two-level one's coarse
-    space (RotatedTwoLevel)."""
+    space (RotatedTwoLevel); `options`: further keyword arguments of the class built (of
+    RotatedRestInverse: tile, block_dim, gemm_precision, ...; of RotatedTwoLevel: tile, ...)."""
     if name not in PRECONDITIONERS:
         raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {name!r}")
+    options = dict(options or {})
     if name == "block-jacobi":
-        return BlockJacobi(solver)
+        return _build(BlockJacobi, options, solver)
     if name == "rotated-two-level":
-        return RotatedTwoLevel(solver, h, coarse_modes=coarse_modes)
+        return _build(RotatedTwoLevel, options, solver, h, coarse_modes=coarse_modes)
     blocks = _robot_blocks(solver.model)
     if name == "auto" and (blocks is None or 3 * blocks[1] > dense_max_dofs):
         log.info("warp-cg: block-Jacobi preconditioner (%s)",
                  "mixed batch" if blocks is None else f"{3 * blocks[1]} DOFs per robot > {dense_max_dofs}")
         return BlockJacobi(solver)
-    return RotatedRestInverse(solver, h, storage=storage, blocks=blocks, product=product)
+    return _build(RotatedRestInverse, options, solver, h, storage=storage, blocks=blocks, product=product)
+
+
+def _build(cls, options, *args, **kwargs):
+    """cls(*args, **kwargs, **options), the options' names checked against cls's keyword arguments."""
+
+    allowed = [p.name for p in inspect.signature(cls.__init__).parameters.values()
+               if p.kind == p.KEYWORD_ONLY and p.name not in kwargs]
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ModelError(f"preconditioner_options {unknown} are not options of {cls.name!r}; "
+                         f"it takes {allowed or 'none'}")
+    return cls(*args, **kwargs, **options)
