@@ -226,6 +226,14 @@ def row_dot_kernel(scalar):
 
 
 @wp.kernel(module="unique")
+def cast_copy(src: wp.array(dtype=Any), dst: wp.array(dtype=Any)):
+    """dst_i = src_i in dst's scalar type (one thread per entry): the gemm product's rows to and
+    from the stored inverse's type."""
+    i = wp.tid()
+    dst[i] = dst.dtype(src[i])
+
+
+@wp.kernel(module="unique")
 def invert_diagonal_blocks(values: wp.array(dtype=Any), diag: wp.array(dtype=wp.int32), out: wp.array(dtype=Any)):
     """Block Jacobi: out_i = inverse of the diagonal block values[diag[i]] (one thread per node)."""
     i = wp.tid()

@@ -123,14 +123,15 @@ def robot_for(key):
 
 
 def gemm_options(specs, dtype):
-    """RotatedRestInverse options (gemm_precision, tile, block_dim) of each "precision:MxNxK:threads"
-    in `specs`, those a `dtype` state can take (tf32 needs float32)."""
+    """(storage, RotatedRestInverse options: gemm_precision, tile, block_dim) of each
+    "precision:MxNxK:threads[:storage]" in `specs`; the storage defaults to float32 for tf32 (which
+    needs it), else to the state's `dtype`."""
     out = []
     for spec in specs:
-        precision, tile, threads = spec.split(":")
-        if precision == "tf32" and dtype != "float32":
-            continue
-        out.append(dict(gemm_precision=precision, tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads)))
+        precision, tile, threads, *storage = spec.split(":")
+        storage = storage[0] if storage else ("float32" if precision == "tf32" else dtype)
+        out.append((storage, dict(gemm_precision=precision, tile=tuple(int(t) for t in tile.split("x")),
+                                  block_dim=int(threads))))
     return out
 
 
@@ -175,8 +176,8 @@ def main(argv=None):
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
                          "rotated rest inverse's products); --two-level adds the two-level ones")
     ap.add_argument("--gemm", nargs="*", default=["default:64x64x32:128"],
-                    help="the batches' gemm products compared, as precision:robotsxDOFsxinner:threads "
-                         "(precision 'default' or 'tf32'; tf32 rows are skipped for float64)")
+                    help="the batches' gemm products compared, as precision:robotsxDOFsxinner:threads[:storage] "
+                         "(precision 'default' or 'tf32'; storage: float32 for tf32, else the state's type)")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
                     help="also the rotated-two-level preconditioner with these coarse_modes (fused-cg)")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
@@ -251,11 +252,11 @@ def main(argv=None):
             rng = np.random.default_rng(B)
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
-                # gemm: the stored inverse in the state's type (the tiled product needs one type)
+                # gemm: the stored inverse in the state's type unless a --gemm variant says otherwise
                 configs = [(None, None, None, None, {})] if dev.is_cpu else [
-                    (solver, "rotated-rest-inverse", p, dtype if p == "gemm" else "float32", g)
+                    (solver, "rotated-rest-inverse", p, storage, g)
                     for solver in a.solvers for p in a.products
-                    for g in (gemm_options(a.gemm, dtype) if p == "gemm" else [{}])] + [
+                    for storage, g in (gemm_options(a.gemm, dtype) if p == "gemm" else [("float32", {})])] + [
                     (solver, "rotated-two-level", k, None, {}) for solver in a.solvers for k in a.two_level]
                 opts = {} if dev.is_cpu else dict(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
@@ -280,7 +281,7 @@ def main(argv=None):
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
                     if product == "gemm":
-                        product = f"gemm ({P.gemm_precision} {'x'.join(map(str, P.tile))}/{P.block_dim})"
+                        product = f"gemm ({P.gemm_precision} {'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage})"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,

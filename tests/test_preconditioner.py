@@ -231,17 +231,19 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
     assert isinstance(sim.solver.preconditioner, BlockJacobi)
 
 
-@pytest.mark.parametrize("robots_per_thread,product",
-                         [(None, "gemv"), (2, "gemv"), (None, "gemm"), (None, "packed"), (2, "packed")])
-def test_batched_dense_product_matches_numpy(device, robots_per_thread, product):
+@pytest.mark.parametrize("robots_per_thread,product,storage",
+                         [(None, "gemv", "float64"), (2, "gemv", "float64"), (None, "gemm", "float64"),
+                          (None, "gemm", "float32"), (None, "packed", "float64"), (2, "packed", "float64")])
+def test_batched_dense_product_matches_numpy(device, robots_per_thread, product, storage):
     """z_b = R_b A_0^{-1} R_b^T r_b for every robot b of a batch, whatever the grouping of robots
     per thread (2 per thread leaves a padded group of one), the tiles of the gemm product
-    (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles) or the
-    packed upper-triangle blocks (8 x 8, the last one partial)."""
+    (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles; with float32
+    storage in a float64 state, its rows converted to float32 and back) or the packed
+    upper-triangle blocks (8 x 8, the last one partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
     sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-10)
     s, m = sim.solver, sim.model
-    P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage="float64", robots_per_thread=robots_per_thread,
+    P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage=storage, robots_per_thread=robots_per_thread,
                                               product=product, tile=(8, 2, 4), packed_block=8)
     assert P.product == product
     sim.run(0.05, tensions=[0.2, 0.1, 0.0, 0.3, 0.05])  # bent: the nodal rotations are not the identity
@@ -260,14 +262,18 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product)
         sl = layout.nodes(b)
         rt = np.einsum("nji,nj->ni", R[sl], r[sl]).ravel()
         ref = 2.0 * np.einsum("nij,nj->ni", R[sl], (A0inv @ rt).reshape(n, 3)) + 0.5 * y[sl]
-        np.testing.assert_allclose(z.numpy()[sl], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+        if storage == "float64":
+            np.testing.assert_allclose(z.numpy()[sl], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+        else:  # the rows rounded to float32, float32 sums: the forward-error bound's scale
+            bound = 2.0 * np.einsum("nij,nj->ni", np.abs(R[sl]), (np.abs(A0inv) @ np.abs(rt)).reshape(n, 3))
+            assert np.all(np.abs(z.numpy()[sl] - ref) <= 1e-5 * bound), b
 
 
-def test_gemm_product_needs_equal_types_and_auto_picks_it_for_large_batches():
+def test_gemm_product_converts_other_storage_types_and_auto_picks_it_for_large_batches():
     joined, _ = batch([beam() for _ in range(3)])
     sim = ws.Simulator(joined, dt=0.01, linear_solver="warp-cg")
-    with pytest.raises(ModelError, match="storage='float64'"):
-        RotatedRestInverse(sim.solver, sim.dt, storage="float32", product="gemm")
+    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", product="gemm").gemm_cast is not None
+    assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm").gemm_cast is None
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=3).product == "gemm"
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=4).product == "gemv"
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=1).product == "gemv"
@@ -311,7 +317,7 @@ def test_tf32_gemm_product_keeps_its_rounding_bound_and_cg_its_tolerance(device)
 def test_gemm_precision_and_preconditioner_options_are_checked():
     joined, _ = batch([beam() for _ in range(3)])
     sim = ws.Simulator(joined, dt=0.01, linear_solver="fused-cg")
-    with pytest.raises(ModelError, match="needs a float32 state"):
+    with pytest.raises(ModelError, match="needs the inverse stored in float32"):
         RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm", gemm_precision="tf32")
     with pytest.raises(ModelError, match="gemm_precision must be"):
         RotatedRestInverse(sim.solver, sim.dt, gemm_precision="fp16")

@@ -47,7 +47,7 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import (invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
+from kernels.precond import (cast_copy, invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
 
 from .errors import ModelError
@@ -172,16 +172,18 @@ class RotatedRestInverse:
             the upper-triangle blocks of the symmetric A_0^{-1} are stored, `packed_block`
             square, and each is read once for both of its products: half the bytes), "gemm" (a tiled
             matrix-matrix product P [x_1 ... x_B], one load of a tile serving `tile[1]` robots
-            from shared memory; needs the state and storage types equal), or "auto" (gemm for
-            batches of at least `gemm_min_robots` robots where the types allow it, packed for one
-            robot, gemv otherwise: the fastest of each case on an H100, BENCHMARKS.md).
+            from shared memory, in the storage type: where it is not the state's, the robots' rows
+            are converted to it and back around the product, two launches), or "auto" (gemm for
+            batches of at least `gemm_min_robots` robots where the state and storage types are
+            equal, packed for one robot, gemv otherwise: the fastest of each case on an H100,
+            BENCHMARKS.md).
         tile: (robots, DOFs, inner) of one thread block's tile in the gemm product
             [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric).
         packed_block: the block size of the packed product (its threads per block).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
         block_dim: threads per block of the gemm product.
-        gemm_precision: the gemm product's arithmetic: "default" (the state's type) or "tf32"
-            (float32 states only: tensor-core products of TF32-rounded inputs, 10-bit mantissa,
+        gemm_precision: the gemm product's arithmetic: "default" (the storage type) or "tf32"
+            (float32 storage only: tensor-core products of TF32-rounded inputs, 10-bit mantissa,
             float32 accumulation; on CUDA cards of compute capability 8.0 or higher, float32
             elsewhere). It makes the preconditioner a few parts in 10^4 less exact, which CG
             tolerates (its residual is the true one's recurrence): BENCHMARKS.md gives the
@@ -202,9 +204,6 @@ class RotatedRestInverse:
         if product not in DENSE_PRODUCTS:
             raise ModelError(f"dense product must be one of {DENSE_PRODUCTS}; got {product!r}")
         same_type = pscalar == m.scalar
-        if product == "gemm" and not same_type:
-            raise ModelError(f"the gemm product needs the stored inverse in the state's type ({m.dtype}); "
-                             f"got storage={storage!r}: pass storage={m.dtype!r} or product='gemv'")
         if gemm_precision not in ("default", "tf32"):
             raise ModelError(f"gemm_precision must be 'default' or 'tf32'; got {gemm_precision!r}")
         self.gemm_precision = gemm_precision
@@ -248,13 +247,16 @@ class RotatedRestInverse:
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
-            if gemm_precision == "tf32" and m.dtype != "float32":
-                raise ModelError(f"gemm_precision='tf32' needs a float32 state; got {m.dtype}: "
-                                 "use dtype='float32' or gemm_precision='default'")
-            self.gemm = tile_gemm_kernel(m.scalar, *self.tile, gemm_precision)
+            if gemm_precision == "tf32" and storage != "float32":
+                raise ModelError(f"gemm_precision='tf32' needs the inverse stored in float32; got storage={storage!r}: "
+                                 "pass storage='float32' or gemm_precision='default'")
+            self.gemm = tile_gemm_kernel(pscalar, *self.tile, gemm_precision)
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
             self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
+            # the product's input and output rows in the storage type, where it is not the state's
+            self.gemm_cast = None if same_type else tuple(
+                wp.zeros((self.num_robots, n), dtype=pscalar, device=dev) for _ in range(2))
             self.fused_layout = LAYOUT_NODES
         else:
             # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
@@ -316,8 +318,13 @@ class RotatedRestInverse:
         n = 3 * self.robot_nodes
         if self.product == "gemm":
             tm, tn, tk = self.tile
+            x, y = (self.gemm_rows, self.t2_rows) if self.gemm_cast is None else self.gemm_cast
+            if self.gemm_cast is not None:
+                wp.launch(cast_copy, x.size, device=m.device, inputs=[self.gemm_rows.flatten(), x.flatten()])
             wp.launch_tiled(self.gemm, dim=[-(-self.num_robots // tm), -(-n // tn)], block_dim=self.block_dim,
-                            device=m.device, inputs=[self.gemm_rows, self.P, -(-n // tk), self.t2_rows])
+                            device=m.device, inputs=[x, self.P, -(-n // tk), y])
+            if self.gemm_cast is not None:
+                wp.launch(cast_copy, y.size, device=m.device, inputs=[y.flatten(), self.t2_rows.flatten()])
             return False
         if self.product == "packed":
             T = self.packed_block
