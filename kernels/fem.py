@@ -291,7 +291,31 @@ def fem_kernels(scalar):
 
     @wp.kernel(module="unique")
     def advance_step(step: wp.array(dtype=wp.int32)):
+        # step[0]: steps since reset_counter; step[1]: solutions since reset_history, capped at 3
         step[0] = step[0] + 1
+        step[1] = wp.min(step[1] + 1, 3)
+
+    @wp.kernel(module="unique")
+    def extrapolate_guess(dv: wp.array(dtype=vec3), dv_1: wp.array(dtype=vec3), dv_2: wp.array(dtype=vec3),
+                          order: int, step: wp.array(dtype=wp.int32)):
+        # one thread per node: the next solve's initial guess from the last solutions s_n (in dv),
+        # s_{n-1} (dv_1) and s_{n-2} (dv_2), the polynomial of degree order - 1 through as many of
+        # them as there are (step[1]): s_n, 2 s_n - s_{n-1} or 3 s_n - 3 s_{n-1} + s_{n-2}; order 0
+        # starts from zero. The history then shifts by one.
+        i = wp.tid()
+        s0 = dv[i]
+        s1 = dv_1[i]
+        k = wp.min(order, step[1])
+        g = s0
+        if order == 0:
+            g = vec3()
+        elif k == 2:
+            g = scalar(2.0) * s0 - s1
+        elif k >= 3:
+            g = scalar(3.0) * (s0 - s1) + dv_2[i]
+        dv_2[i] = s1
+        dv_1[i] = s0
+        dv[i] = g
 
     return dict(
         vec3=vec3,
@@ -307,4 +331,5 @@ def fem_kernels(scalar):
         update_state=update_state,
         check_finite=check_finite,
         advance_step=advance_step,
+        extrapolate_guess=extrapolate_guess,
     )

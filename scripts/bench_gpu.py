@@ -175,6 +175,9 @@ def main(argv=None):
     ap.add_argument("--single-products", nargs="*", default=["-", "gemv", "packed"], choices=["-", "gemv", "packed"],
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
                          "rotated rest inverse's products); --two-level adds the two-level ones")
+    ap.add_argument("--initial-guess", nargs="*", default=["quadratic"], choices=["zero", "previous", "linear", "quadratic"],
+                    help="the CG's initial guesses compared for one robot (ImplicitEuler initial_guess); "
+                         "the batches take the first")
     ap.add_argument("--gemm", nargs="*", default=["default:64x64x32:128"],
                     help="the batches' gemm products compared, as precision:robotsxDOFsxinner:threads[:storage] "
                          "(precision 'default' or 'tf32'; storage: float32 for tf32, else the state's type)")
@@ -202,20 +205,22 @@ def main(argv=None):
     print(f"# {time.strftime('%Y-%m-%d')}, device {dev.name} ({a.device}), warp {wp.__version__}, CG tol {a.tol:g}, "
           f"median of {a.steps} steps" + (f", copy bandwidth {bw / 1e9:.0f} GB/s" if bw else ""), flush=True)
     print("| trunk | nodes | tets | dtype | solver | preconditioner | product | graph | fused (unroll matvec block) "
-          "| ms/step | CG it/step | unconverged | ms per CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| initial guess | ms/step | CG it/step | unconverged | ms per CG it | floor per CG it [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for solver, pre, product, graph, f in variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs,
-                                                           a.solvers, fused, a.two_level):
+            for (solver, pre, product, graph, f), guess in itertools.product(
+                    variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs, a.solvers, fused, a.two_level),
+                    a.initial_guess):
                 if product in ("-", "gemv", "packed") and product not in a.single_products and solver != "scipy-lagged-lu":
                     continue
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product in ("gemv", "packed") else "auto")
+                opts.update(initial_guess=guess)
                 if pre == "rotated-two-level":
                     opts.update(coarse_modes=int(product[2:]))
                 if f is not None:
@@ -224,19 +229,19 @@ def main(argv=None):
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "
-                                                   f"fused={fcfg}")
+                                                   f"fused={fcfg} guess={guess}")
                 if got is None:
                     continue
                 ms, its, failed = got
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
                            solver=solver, preconditioner=pre, product=product, graph=graph, fused=fcfg,
-                           ms_per_step=ms,
+                           initial_guess=guess, ms_per_step=ms,
                            cg_its_per_step=its, unconverged=failed,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
                 print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {product} | {graph} | "
-                      f"{fcfg} | "
+                      f"{fcfg} | {guess} | "
                       f"{ms:.3f} | {its:.1f} | {failed} | "
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
@@ -258,7 +263,9 @@ def main(argv=None):
                     for solver in a.solvers for p in a.products
                     for storage, g in (gemm_options(a.gemm, dtype) if p == "gemm" else [("float32", {})])] + [
                     (solver, "rotated-two-level", k, None, {}) for solver in a.solvers for k in a.two_level]
-                opts = {} if dev.is_cpu else dict(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
+                opts = dict(initial_guess=a.initial_guess[0])
+                if not dev.is_cpu:
+                    opts.update(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)

@@ -59,6 +59,8 @@ from .preconditioner import PRECONDITIONERS, make_preconditioner
 log = logging.getLogger("warpsoft")
 
 LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg", "fused-cg")
+# initial guess -> solutions it extrapolates from (kernels/fem.py extrapolate_guess; 0: none, from zero)
+INITIAL_GUESSES = {"zero": 0, "previous": 1, "linear": 2, "quadratic": 3}
 DEVICE_SOLVERS = ("warp-cg", "fused-cg")  # the solvers whose step stays on the Warp device (capturable)
 
 
@@ -90,6 +92,11 @@ class ImplicitEuler:
             (warpsoft.preconditioner.RotatedTwoLevel).
         cg_matvec, cg_block_dim: of "fused-cg", its matrix product ("rows": a thread per node,
             "blocks": a thread per nonzero block) and its threads per block on CUDA.
+        initial_guess: where each step's iterative solve starts (the direct and lagged-LU solves
+            take none): "zero", "previous" (the last step's solution), "linear" or "quadratic"
+            (default: the polynomial through the last two or three steps' solutions, extrapolated
+            one step; fewer CG iterations on smooth motion, BENCHMARKS.md; the solution is the
+            same to the solve's tolerance).
         preconditioner_options: further keyword arguments of the preconditioner's class
             (warpsoft.preconditioner; e.g. {"gemm_precision": "tf32", "tile": (128, 128, 32),
             "block_dim": 256} for RotatedRestInverse's gemm product). With preconditioner="auto"
@@ -99,7 +106,7 @@ class ImplicitEuler:
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
                  dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2, cg_matvec="rows",
-                 cg_block_dim=256, coarse_modes=64, preconditioner_options=None):
+                 cg_block_dim=256, coarse_modes=64, preconditioner_options=None, initial_guess="quadratic"):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -108,6 +115,8 @@ class ImplicitEuler:
             linear_solver = "scipy-lagged-lu" if model.device.is_cpu else "fused-cg"
         if linear_solver.startswith("scipy") and not model.device.is_cpu:
             raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
+        if initial_guess not in INITIAL_GUESSES:
+            raise ModelError(f"initial_guess must be one of {tuple(INITIAL_GUESSES)}; got {initial_guess!r}")
         if int(newton_iterations) < 1:
             raise ModelError(f"newton_iterations must be >= 1; got {newton_iterations}")
         self.model = model
@@ -124,7 +133,10 @@ class ImplicitEuler:
         self.energy = wp.zeros(m.num_tets, dtype=m.scalar, device=dev)
         self.lengths = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=dev)
         self.flag = wp.array([np.iinfo(np.int32).max], dtype=wp.int32, device=dev)
-        self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)  # steps since reset_counter, on the device
+        # on the device: steps since reset_counter, solutions since reset_history (kernels/fem.py advance_step)
+        self.step_counter = wp.zeros(2, dtype=wp.int32, device=dev)
+        self.initial_guess = initial_guess
+        self.dv_1, self.dv_2 = z(), z()  # the solutions of the two steps before the last (initial_guess)
         # iterations and unconverged solves of device-side solves (read only when asked)
         self.device_counts = wp.zeros(2, dtype=wp.int64, device=dev)
         self.preconditioner_name = preconditioner
@@ -165,7 +177,12 @@ class ImplicitEuler:
 
     def reset_counter(self, step=0):
         """Set the device step counter (the step index check_finite reports)."""
-        self.step_counter.fill_(int(step))
+        self.step_counter[0:1].fill_(int(step))
+
+    def reset_history(self):
+        """Forget the earlier steps' solutions that initial_guess extrapolates from (after the state
+        was set anew): the next step starts from the last solution, the one after from a line."""
+        self.step_counter[1:2].fill_(0)
 
     def prepare(self, h):
         """Build what a step of h [s] needs before it can run on the device alone (the
@@ -429,6 +446,9 @@ class ImplicitEuler:
         self.prepare(h)
         wp.copy(self.v_k, state_in.v)
         wp.copy(self.y, state_in.q)
+        if self.initial_guess != "previous":
+            wp.launch(k["extrapolate_guess"], m.num_nodes, device=dev,
+                      inputs=[self.dv, self.dv_1, self.dv_2, INITIAL_GUESSES[self.initial_guess], self.step_counter])
         its = 0
         for it in range(self.newton_iterations):
             if feedback is not None:

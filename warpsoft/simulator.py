@@ -97,6 +97,7 @@ class Simulator:
         self.time = float(time)
         self.steps = 0
         self.solver.reset_counter(0)
+        self.solver.reset_history()
 
     def positions(self) -> np.ndarray:
         return self.state.q.numpy().astype(np.float64)
