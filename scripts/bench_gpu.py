@@ -178,6 +178,8 @@ def main(argv=None):
     ap.add_argument("--initial-guess", nargs="*", default=["quadratic"], choices=["zero", "previous", "linear", "quadratic"],
                     help="the CG's initial guesses compared for one robot (ImplicitEuler initial_guess); "
                          "the batches take the first")
+    ap.add_argument("--single-storage", nargs="*", default=["float32"], choices=["float32", "float64"],
+                    help="one robot on CUDA: the dense inverse's storage types compared (gemv and packed)")
     ap.add_argument("--gemm", nargs="*", default=["default:64x64x32:128"],
                     help="the batches' gemm products compared, as precision:robotsxDOFsxinner:threads[:storage] "
                          "(precision 'default' or 'tf32'; storage: float32 for tf32, else the state's type)")
@@ -212,20 +214,24 @@ def main(argv=None):
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for (solver, pre, product, graph, f), guess in itertools.product(
+            for (solver, pre, product, graph, f), guess, storage in itertools.product(
                     variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs, a.solvers, fused, a.two_level),
-                    a.initial_guess):
+                    a.initial_guess, a.single_storage):
                 if product in ("-", "gemv", "packed") and product not in a.single_products and solver != "scipy-lagged-lu":
                     continue
+                if storage != a.single_storage[0] and product not in ("gemv", "packed"):
+                    continue  # the storage types matter to the dense products only
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product in ("gemv", "packed") else "auto")
-                opts.update(initial_guess=guess)
+                opts.update(initial_guess=guess, preconditioner_storage=storage)
                 if pre == "rotated-two-level":
                     opts.update(coarse_modes=int(product[2:]))
                 if f is not None:
                     opts.update(cg_unroll=f[0], cg_matvec=f[1], cg_block_dim=f[2])
                 fcfg = "-" if f is None else " ".join(map(str, f))
+                if product in ("gemv", "packed"):
+                    product = f"{product} ({storage})"
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "

@@ -47,7 +47,7 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import (cast_copy, invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
+from kernels.precond import (GEMM_PRECISIONS, cast_copy, invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
 
 from .errors import ModelError
@@ -182,12 +182,13 @@ class RotatedRestInverse:
         packed_block: the block size of the packed product (its threads per block).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
         block_dim: threads per block of the gemm product.
-        gemm_precision: the gemm product's arithmetic: "default" (the storage type) or "tf32"
-            (float32 storage only: tensor-core products of TF32-rounded inputs, 10-bit mantissa,
-            float32 accumulation; on CUDA cards of compute capability 8.0 or higher, float32
-            elsewhere). It makes the preconditioner a few parts in 10^4 less exact, which CG
-            tolerates (its residual is the true one's recurrence): BENCHMARKS.md gives the
-            iterations it costs. Other products ignore it.
+        gemm_precision: the gemm product's arithmetic (float32 storage for all but "default";
+            kernels/precond.py tile_gemm_kernel): "default" (the storage type), "tf32" (one
+            tensor-core product of TF32-rounded inputs, 11 significant bits: cheap, but a rest
+            inverse of condition number ~1e6 rounded so is no longer positive definite, and CG
+            may then stall) or "3xtf32" (three tensor-core products of split inputs, float32-like
+            accuracy). Tensor cores on CUDA cards of compute capability 8.0 or higher, float32
+            elsewhere; BENCHMARKS.md gives their speed and iterations. Other products ignore it.
     """
 
     name = "rotated-rest-inverse"
@@ -204,8 +205,8 @@ class RotatedRestInverse:
         if product not in DENSE_PRODUCTS:
             raise ModelError(f"dense product must be one of {DENSE_PRODUCTS}; got {product!r}")
         same_type = pscalar == m.scalar
-        if gemm_precision not in ("default", "tf32"):
-            raise ModelError(f"gemm_precision must be 'default' or 'tf32'; got {gemm_precision!r}")
+        if gemm_precision not in GEMM_PRECISIONS:
+            raise ModelError(f"gemm_precision must be one of {GEMM_PRECISIONS}; got {gemm_precision!r}")
         self.gemm_precision = gemm_precision
         if product == "auto":
             if same_type and self.num_robots >= int(gemm_min_robots):
@@ -247,9 +248,9 @@ class RotatedRestInverse:
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
-            if gemm_precision == "tf32" and storage != "float32":
-                raise ModelError(f"gemm_precision='tf32' needs the inverse stored in float32; got storage={storage!r}: "
-                                 "pass storage='float32' or gemm_precision='default'")
+            if gemm_precision != "default" and storage != "float32":
+                raise ModelError(f"gemm_precision={gemm_precision!r} needs the inverse stored in float32; got "
+                                 f"storage={storage!r}: pass storage='float32' or gemm_precision='default'")
             self.gemm = tile_gemm_kernel(pscalar, *self.tile, gemm_precision)
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
