@@ -180,6 +180,8 @@ def main(argv=None):
                          "the batches take the first")
     ap.add_argument("--single-storage", nargs="*", default=["float32"], choices=["float32", "float64"],
                     help="one robot on CUDA: the dense inverse's storage types compared (gemv and packed)")
+    ap.add_argument("--packed-block", type=int, default=None,
+                    help="one robot on CUDA: the packed product's block size (RotatedRestInverse packed_block; default 32)")
     ap.add_argument("--gemm", nargs="*", default=["default:64x64x32:128"],
                     help="the batches' gemm products compared, as precision:robotsxDOFsxinner:threads[:storage] "
                          "(precision 'default' or 'tf32'; storage: float32 for tf32, else the state's type)")
@@ -225,13 +227,16 @@ def main(argv=None):
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product in ("gemv", "packed") else "auto")
                 opts.update(initial_guess=guess, preconditioner_storage=storage)
+                if product == "packed" and a.packed_block is not None:
+                    opts.update(preconditioner_options=dict(packed_block=a.packed_block))
                 if pre == "rotated-two-level":
                     opts.update(coarse_modes=int(product[2:]))
                 if f is not None:
                     opts.update(cg_unroll=f[0], cg_matvec=f[1], cg_block_dim=f[2])
                 fcfg = "-" if f is None else " ".join(map(str, f))
                 if product in ("gemv", "packed"):
-                    product = f"{product} ({storage})"
+                    block = f", {a.packed_block}x{a.packed_block} blocks" if product == "packed" and a.packed_block else ""
+                    product = f"{product} ({storage}{block})"
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "
