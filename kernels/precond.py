@@ -172,9 +172,6 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
     return packed_symmetric_apply
 
 
-GEMM_PRECISIONS = ("default", "tf32", "3xtf32")
-
-
 @functools.lru_cache(maxsize=None)
 def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default"):
     """C = A B for dense row-major A (M x K) and B (K x N) of type `scalar`, one thread block per
@@ -183,23 +180,14 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default"):
     size need be a multiple of a tile. The batched preconditioner product P [x_1 ... x_B]: one
     load of a tile of P serves tile_n robots from shared memory.
 
-    precision: GEMM_PRECISIONS: "default" (wp.tile_matmul in the tiles' type), "tf32" (float32
-    only: one tensor-core product of inputs rounded to TF32, 11 significant bits, float32 sums)
-    or "3xtf32" (float32 only: each tile split as x = x_hi + x_lo, x_hi its leading 11 bits by
-    Veltkamp's splitting, and A B = A_hi B_hi + A_lo B_hi + A_hi B_lo in three TF32 products,
-    float32-like accuracy at tensor-core speed: the trunk's rest inverse has a condition number
-    of ~2e6, which TF32's 2^-11 rounding of it alone makes indefinite). On the CPU Warp computes
-    "tf32" in float32. Launch inputs: A, B, the number of k tiles, C."""
+    precision: wp.tile_matmul's "default" (the tiles' type) or "tf32" (float32 only: tensor-core
+    products of inputs rounded to TF32's 11 significant bits; float32 on the CPU). The
+    preconditioner uses "default"; "tf32" is here for scripts/bench_gemm.py, which found it no
+    faster on an H100 with these tiles (BENCHMARKS.md: the product is bound by its tile loads)."""
     TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
-    if precision not in GEMM_PRECISIONS:
-        raise ValueError(f"tile gemm precision must be one of {GEMM_PRECISIONS}; got {precision!r}")
-    TF32, SPLIT = precision == "tf32", precision == "3xtf32"
-
-    @wp.func
-    def leading_bits(x: scalar):
-        # Veltkamp: the float32 x rounded to its leading 24 - 13 = 11 significant bits (exact in TF32)
-        c = scalar(8193.0) * x
-        return c - (c - x)
+    if precision not in ("default", "tf32"):
+        raise ValueError(f"tile gemm precision must be 'default' or 'tf32'; got {precision!r}")
+    TF32 = precision == "tf32"
 
     @wp.kernel(module="unique")
     def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
@@ -209,15 +197,7 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default"):
         for k in range(k_tiles):
             a = wp.tile_load(A, shape=(TM, TK), offset=(i * TM, k * TK))
             b = wp.tile_load(B, shape=(TK, TN), offset=(k * TK, j * TN))
-            if wp.static(SPLIT):
-                a_hi = wp.tile_map(leading_bits, a)
-                b_hi = wp.tile_map(leading_bits, b)
-                a_lo = a - a_hi
-                b_lo = b - b_hi
-                wp.tile_matmul(a_lo, b_hi, acc, precision="tf32")
-                wp.tile_matmul(a_hi, b_lo, acc, precision="tf32")
-                wp.tile_matmul(a_hi, b_hi, acc, precision="tf32")
-            elif wp.static(TF32):  # the argument must be a literal
+            if wp.static(TF32):  # the argument must be a literal
                 wp.tile_matmul(a, b, acc, precision="tf32")
             else:
                 wp.tile_matmul(a, b, acc)

@@ -6,7 +6,7 @@ product="gemm"; kernels/precond.py tile_gemm_kernel).
 For each (state type, precision, tile, threads) variant: the median time of one product, its
 rate [TFLOP/s], and its error against the float64 product of the same (rounded) inputs, as the
 largest ratio |Y - Y_exact| / (|X| |P|) entry by entry (the forward-error bound's scale: float32
-sums give ~n 2^-24 at worst, TF32 inputs ~2^-11, the split 3xtf32 ~2^-22). X and P are random (P symmetric positive
+sums give ~n 2^-24 at worst, TF32 inputs ~2^-11). X and P are random (P symmetric positive
 definite, of the trunk's size): the timing does not depend on the values. Run it through the device tool:
 
     python scripts/bench_gemm.py --device cuda:0 [--robots 1024] [--dofs 2127]
@@ -24,10 +24,9 @@ import warp as wp
 sys.path.insert(0, __file__.rsplit("/scripts/", 1)[0])  # kernels/ from a checkout
 from kernels.precond import tile_gemm_kernel  # noqa: E402
 
-DEFAULT_VARIANTS = [  # the most telling first (a run cut short keeps them)
-    "float32:default:64x64x32:128", "float32:tf32:64x64x32:128", "float32:3xtf32:64x64x32:128",
-    "float32:tf32:128x128x32:256", "float32:3xtf32:128x128x32:256", "float32:3xtf32:128x64x32:128",
-    "float64:default:64x64x32:128", "float32:default:128x128x32:256", "float64:default:128x64x16:256",
+DEFAULT_VARIANTS = [  # the most telling first (a run cut short keeps them; each compiles for ~40 s on an H100)
+    "float32:default:64x64x32:128", "float32:tf32:64x64x32:128", "float32:default:128x64x32:256",
+    "float32:default:64x128x32:256", "float64:default:64x64x32:128", "float64:default:64x64x16:128",
 ]
 
 

@@ -123,15 +123,13 @@ def robot_for(key):
 
 
 def gemm_options(specs, dtype):
-    """(storage, RotatedRestInverse options: gemm_precision, tile, block_dim) of each
-    "precision:MxNxK:threads[:storage]" in `specs`; the storage defaults to float32 for tf32 (which
-    needs it), else to the state's `dtype`."""
+    """(storage, RotatedRestInverse options: tile, block_dim) of each "MxNxK:threads[:storage]" in
+    `specs`; the storage defaults to the state's `dtype`."""
     out = []
     for spec in specs:
-        precision, tile, threads, *storage = spec.split(":")
-        storage = storage[0] if storage else ("float32" if precision == "tf32" else dtype)
-        out.append((storage, dict(gemm_precision=precision, tile=tuple(int(t) for t in tile.split("x")),
-                                  block_dim=int(threads))))
+        tile, threads, *storage = spec.split(":")
+        out.append((storage[0] if storage else dtype,
+                    dict(tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads))))
     return out
 
 
@@ -182,9 +180,9 @@ def main(argv=None):
                     help="one robot on CUDA: the dense inverse's storage types compared (gemv and packed)")
     ap.add_argument("--packed-block", type=int, default=None,
                     help="one robot on CUDA: the packed product's block size (RotatedRestInverse packed_block; default 32)")
-    ap.add_argument("--gemm", nargs="*", default=["default:64x64x32:128"],
-                    help="the batches' gemm products compared, as precision:robotsxDOFsxinner:threads[:storage] "
-                         "(precision 'default' or 'tf32'; storage: float32 for tf32, else the state's type)")
+    ap.add_argument("--gemm", nargs="*", default=["64x64x32:128"],
+                    help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage] "
+                         "(storage: float32 or float64, default the state's type)")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
                     help="also the rotated-two-level preconditioner with these coarse_modes (fused-cg)")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
@@ -299,7 +297,7 @@ def main(argv=None):
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
                     if product == "gemm":
-                        product = f"gemm ({P.gemm_precision} {'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage})"
+                        product = f"gemm ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage})"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,

@@ -281,50 +281,21 @@ def test_gemm_product_converts_other_storage_types_and_auto_picks_it_for_large_b
     assert RotatedRestInverse(single.solver, single.dt).product == "packed"
 
 
-@pytest.mark.parametrize("precision,bound", [("tf32", 3e-3), ("3xtf32", 2e-5)])
-def test_tensor_core_gemm_products_keep_their_rounding_bounds_and_cg_its_tolerance(device, precision, bound):
-    """gemm_precision "tf32" and "3xtf32" (tensor cores on CUDA; float32 products on the CPU): the
-    product z = R A_0^{-1} R^T r is within the forward-error bound of its inputs' rounding with
-    float32 sums, |z - z_exact| <= c |R| |A_0^{-1}| |R^T r| entry by entry (c = 3e-3 for TF32's
-    2^-11; 2e-5 for the split product, whose dropped term A_lo B_lo is 2^-22 and each TF32
-    rounding of a low part 2^-23), and a batch run with it reaches the same positions as with
-    the float32 product, every solve converged."""
-    joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
-    tensions = layout.join([[0.2], [0.1], [0.0], [0.3], [0.05]])
+def test_preconditioner_options_are_checked_and_reach_the_gemm_product(device):
+    """preconditioner_options reach the class built (tile and threads of the gemm product, whose
+    batch run then matches the default tiles' to the solve's tolerance); unknown names fail
+    with the names that would do."""
+    joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5)])
     runs = {}
-    for prec in ("default", precision):
-        sim = ws.Simulator(joined, dt=0.01, device=device, dtype="float32", linear_solver="fused-cg", tol=1e-6,
-                           preconditioner_product="gemm", preconditioner_storage="float32",
-                           preconditioner_options=dict(gemm_precision=prec, tile=(8, 8, 8), block_dim=32))
-        runs[prec] = sim.run(0.1, tensions=tensions)
-        assert sim.solver.unconverged_solves == 0
-    P = sim.solver.preconditioner
-    assert P.product == "gemm" and P.gemm_precision == precision
-    m = sim.model
-    R = P.R.numpy().astype(np.float64)
-    r = np.random.default_rng(5).standard_normal((m.num_nodes, 3))
-    z = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
-    P.operator.matvec(wp.array(r, dtype=m.vec3, device=m.device), z, z, 1.0, 0.0)
-    A0inv = P.dense().astype(np.float64)
-    n = A0inv.shape[0] // 3
-    for b in range(5):
-        sl = layout.nodes(b)
-        rt = np.einsum("nji,nj->ni", R[sl], r[sl]).ravel()
-        exact = np.einsum("nij,nj->ni", R[sl], (A0inv @ rt).reshape(n, 3))
-        scale = np.einsum("nij,nj->ni", np.abs(R[sl]), (np.abs(A0inv) @ np.abs(rt)).reshape(n, 3))
-        assert np.all(np.abs(z.numpy()[sl] - exact) <= bound * scale), b
-    d = np.abs(runs["default"].positions[-1] - runs["default"].positions[0]).max()
-    assert np.abs(runs[precision].positions[-1] - runs["default"].positions[-1]).max() <= 1e-3 * d
-
-
-def test_gemm_precision_and_preconditioner_options_are_checked():
-    joined, _ = batch([beam() for _ in range(3)])
-    sim = ws.Simulator(joined, dt=0.01, linear_solver="fused-cg")
-    for precision in ("tf32", "3xtf32"):
-        with pytest.raises(ModelError, match="needs the inverse stored in float32"):
-            RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm", gemm_precision=precision)
-    with pytest.raises(ModelError, match="gemm_precision must be"):
-        RotatedRestInverse(sim.solver, sim.dt, gemm_precision="fp16")
+    for tile, threads in (((64, 64, 32), 128), ((8, 16, 8), 32)):
+        sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10,
+                           preconditioner_product="gemm", preconditioner_storage="float64",
+                           preconditioner_options=dict(tile=tile, block_dim=threads))
+        runs[tile] = sim.run(0.05, tensions=layout.join([[0.2], [0.1], [0.3]])).positions
+        P = sim.solver.preconditioner
+        assert P.product == "gemm" and P.tile == tile and P.block_dim == threads
+    d = np.abs(runs[(64, 64, 32)][-1] - runs[(64, 64, 32)][0]).max()
+    assert np.abs(runs[(8, 16, 8)] - runs[(64, 64, 32)]).max() <= 1e-7 * d
     with pytest.raises(ModelError, match=r"\['tiles'\] are not options of 'rotated-rest-inverse'"):
         make_preconditioner("rotated-rest-inverse", sim.solver, sim.dt, options={"tiles": (8, 8, 8)})
     with pytest.raises(ModelError, match="are not options of 'block-jacobi'; it takes none"):

@@ -98,8 +98,8 @@ class ImplicitEuler:
             one step; fewer CG iterations on smooth motion, BENCHMARKS.md; the solution is the
             same to the solve's tolerance).
         preconditioner_options: further keyword arguments of the preconditioner's class
-            (warpsoft.preconditioner; e.g. {"gemm_precision": "tf32", "tile": (128, 128, 32),
-            "block_dim": 256} for RotatedRestInverse's gemm product). With preconditioner="auto"
+            (warpsoft.preconditioner; e.g. {"tile": (128, 64, 32), "block_dim": 256} for
+            RotatedRestInverse's gemm product, {"packed_block": 64} for its packed one). With preconditioner="auto"
             they go to the rotated rest inverse only.
     """
 

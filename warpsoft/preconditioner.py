@@ -47,7 +47,7 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import (GEMM_PRECISIONS, cast_copy, invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
+from kernels.precond import (cast_copy, invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
 
 from .errors import ModelError
@@ -182,20 +182,13 @@ class RotatedRestInverse:
         packed_block: the block size of the packed product (its threads per block).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
         block_dim: threads per block of the gemm product.
-        gemm_precision: the gemm product's arithmetic (float32 storage for all but "default";
-            kernels/precond.py tile_gemm_kernel): "default" (the storage type), "tf32" (one
-            tensor-core product of TF32-rounded inputs, 11 significant bits: cheap, but a rest
-            inverse of condition number ~1e6 rounded so is no longer positive definite, and CG
-            may then stall) or "3xtf32" (three tensor-core products of split inputs, float32-like
-            accuracy). Tensor cores on CUDA cards of compute capability 8.0 or higher, float32
-            elsewhere; BENCHMARKS.md gives their speed and iterations. Other products ignore it.
     """
 
     name = "rotated-rest-inverse"
     fused_PB = fused_YB = None
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
-                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32, gemm_precision="default"):
+                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32):
         m = self.model = solver.model
         self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
@@ -205,9 +198,6 @@ class RotatedRestInverse:
         if product not in DENSE_PRODUCTS:
             raise ModelError(f"dense product must be one of {DENSE_PRODUCTS}; got {product!r}")
         same_type = pscalar == m.scalar
-        if gemm_precision not in GEMM_PRECISIONS:
-            raise ModelError(f"gemm_precision must be one of {GEMM_PRECISIONS}; got {gemm_precision!r}")
-        self.gemm_precision = gemm_precision
         if product == "auto":
             if same_type and self.num_robots >= int(gemm_min_robots):
                 product = "gemm"
@@ -248,10 +238,7 @@ class RotatedRestInverse:
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
-            if gemm_precision != "default" and storage != "float32":
-                raise ModelError(f"gemm_precision={gemm_precision!r} needs the inverse stored in float32; got "
-                                 f"storage={storage!r}: pass storage='float32' or gemm_precision='default'")
-            self.gemm = tile_gemm_kernel(pscalar, *self.tile, gemm_precision)
+            self.gemm = tile_gemm_kernel(pscalar, *self.tile)
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
             self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
@@ -453,7 +440,7 @@ def make_preconditioner(name, solver, h, *, dense_max_dofs=12000, storage="float
     DOFs and a batch shares one mesh, block Jacobi otherwise. `product`: the rotated rest
     inverse's dense product (RotatedRestInverse); `coarse_modes`: the two-level one's coarse
     space (RotatedTwoLevel); `options`: further keyword arguments of the class built (of
-    RotatedRestInverse: tile, block_dim, gemm_precision, ...; of RotatedTwoLevel: tile, ...)."""
+    RotatedRestInverse: tile, block_dim, packed_block, ...; of RotatedTwoLevel: tile, ...)."""
     if name not in PRECONDITIONERS:
         raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {name!r}")
     options = dict(options or {})
