@@ -173,7 +173,7 @@ def main(argv=None):
     ap.add_argument("--single-products", nargs="*", default=["-", "gemv", "packed"], choices=["-", "gemv", "packed"],
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
                          "rotated rest inverse's products); --two-level adds the two-level ones")
-    ap.add_argument("--initial-guess", nargs="*", default=["quadratic"], choices=["zero", "previous", "linear", "quadratic"],
+    ap.add_argument("--initial-guess", nargs="*", default=["auto"], choices=["auto", "zero", "previous", "linear", "quadratic"],
                     help="the CG's initial guesses compared for one robot (ImplicitEuler initial_guess); "
                          "the batches take the first")
     ap.add_argument("--single-storage", nargs="*", default=["float32"], choices=["float32", "float64"],

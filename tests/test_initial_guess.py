@@ -55,5 +55,7 @@ def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations
     for guess in ("previous", "linear", "quadratic"):
         assert np.abs(runs[guess] - runs["zero"]).max() <= 1e-6 * d, guess
     assert its["quadratic"] <= its["linear"] < its["zero"] and its["previous"] <= its["zero"], its
-    with pytest.raises(ws.ModelError, match="initial_guess must be one of"):
+    with pytest.raises(ws.ModelError, match="initial_guess must be 'auto' or one of"):
         ws.Simulator(beam(), dt=0.01, initial_guess="cubic")
+    assert ws.Simulator(beam(), dt=0.01).solver.initial_guess == "quadratic"
+    assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "linear"

@@ -94,9 +94,10 @@ class ImplicitEuler:
             "blocks": a thread per nonzero block) and its threads per block on CUDA.
         initial_guess: where each step's iterative solve starts (the direct and lagged-LU solves
             take none): "zero", "previous" (the last step's solution), "linear" or "quadratic"
-            (default: the polynomial through the last two or three steps' solutions, extrapolated
-            one step; fewer CG iterations on smooth motion, BENCHMARKS.md; the solution is the
-            same to the solve's tolerance).
+            (the polynomial through the last two or three steps' solutions, extrapolated one
+            step), or "auto" (default: quadratic in float64, linear in float32, whose rounding
+            the quadratic amplifies; the fewest CG iterations of the four on the trunks,
+            BENCHMARKS.md). The solution is the same to the solve's tolerance.
         preconditioner_options: further keyword arguments of the preconditioner's class
             (warpsoft.preconditioner; e.g. {"tile": (128, 64, 32), "block_dim": 256} for
             RotatedRestInverse's gemm product, {"packed_block": 64} for its packed one). With preconditioner="auto"
@@ -106,7 +107,7 @@ class ImplicitEuler:
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
                  dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2, cg_matvec="rows",
-                 cg_block_dim=256, coarse_modes=64, preconditioner_options=None, initial_guess="quadratic"):
+                 cg_block_dim=256, coarse_modes=64, preconditioner_options=None, initial_guess="auto"):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -115,8 +116,10 @@ class ImplicitEuler:
             linear_solver = "scipy-lagged-lu" if model.device.is_cpu else "fused-cg"
         if linear_solver.startswith("scipy") and not model.device.is_cpu:
             raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
+        if initial_guess == "auto":
+            initial_guess = "quadratic" if model.dtype == "float64" else "linear"
         if initial_guess not in INITIAL_GUESSES:
-            raise ModelError(f"initial_guess must be one of {tuple(INITIAL_GUESSES)}; got {initial_guess!r}")
+            raise ModelError(f"initial_guess must be 'auto' or one of {tuple(INITIAL_GUESSES)}; got {initial_guess!r}")
         if int(newton_iterations) < 1:
             raise ModelError(f"newton_iterations must be >= 1; got {newton_iterations}")
         self.model = model
