@@ -100,8 +100,8 @@ class ImplicitEuler:
             BENCHMARKS.md). The solution is the same to the solve's tolerance.
         preconditioner_options: further keyword arguments of the preconditioner's class
             (warpsoft.preconditioner; e.g. {"tile": (128, 64, 32), "block_dim": 256} for
-            RotatedRestInverse's gemm product, {"packed_block": 64} for its packed one). With preconditioner="auto"
-            they go to the rotated rest inverse only.
+            RotatedRestInverse's gemm product, {"packed_block": 64} for its packed one). With
+            preconditioner="auto" they go to the rotated rest inverse only.
     """
 
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
@@ -184,7 +184,8 @@ class ImplicitEuler:
 
     def reset_history(self):
         """Forget the earlier steps' solutions that initial_guess extrapolates from (after the state
-        was set anew): the next step starts from the last solution, the one after from a line."""
+        was set anew): the next two steps start from the last solution, the third from the line
+        through the last two, the later ones from the full extrapolation."""
         self.step_counter[1:2].fill_(0)
 
     def prepare(self, h):
