@@ -191,7 +191,8 @@ def main(argv=None):
                     help="fused-cg: iterations per test of the device loop's condition, compared (single robot); "
                          "the batches use the first")
     ap.add_argument("--cg-matvec", nargs="*", default=["rows"], choices=["rows", "blocks"],
-                    help="fused-cg: its matrix product, a thread per node or per nonzero block (single robot)")
+                    help="fused-cg: its matrix product, a thread per node or per nonzero block (one robot: with each "
+                         "--unroll and --cg-block-dim; batches: each)")
     ap.add_argument("--cg-block-dim", type=int, nargs="*", default=[256],
                     help="fused-cg: threads per block of its vector kernels (single robot)")
     ap.add_argument("--max-iterations", type=int, default=20000,
@@ -267,28 +268,32 @@ def main(argv=None):
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
                 # gemm: the stored inverse in the state's type unless a --gemm variant says otherwise
-                configs = [(None, None, None, None, {})] if dev.is_cpu else [
-                    (solver, "rotated-rest-inverse", p, storage, g)
-                    for solver in a.solvers for p in a.products
+                # fused-cg once per --cg-matvec (a thread per node row, or per nonzero block: coalesced reads)
+                matvecs = lambda solver: a.cg_matvec if solver == "fused-cg" else ["rows"]
+                configs = [(None, None, None, None, {}, "rows")] if dev.is_cpu else [
+                    (solver, "rotated-rest-inverse", p, storage, g, mv)
+                    for solver in a.solvers for mv in matvecs(solver) for p in a.products
                     for storage, g in (gemm_options(a.gemm, dtype) if p == "gemm" else [("float32", {})])] + [
-                    (solver, "rotated-two-level", k, None, {}) for solver in a.solvers for k in a.two_level]
+                    (solver, "rotated-two-level", k, None, {}, mv) for solver in a.solvers for mv in matvecs(solver)
+                    for k in a.two_level]
                 opts = dict(initial_guess=a.initial_guess[0])
                 if not dev.is_cpu:
                     opts.update(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
-                for solver, pre, product, storage, pre_opts in configs:
+                for solver, pre, product, storage, pre_opts, mv in configs:
                     if pre == "rotated-two-level":  # "product": its coarse_modes
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product,
-                                             preconditioner_options={})
+                                             preconditioner_options={}, cg_matvec=mv)
                         sim.reset(positions=layout.join([q_eq] * B))
                     elif product is not None:
                         # the same simulator (model, batch) with another solver: new preconditioner, captures
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, preconditioner_product=product,
-                                             preconditioner_storage=storage, preconditioner_options=pre_opts)
+                                             preconditioner_storage=storage, preconditioner_options=pre_opts,
+                                             cg_matvec=mv)
                         sim.reset(positions=layout.join([q_eq] * B))
-                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {product} {pre_opts}")
+                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts}")
                     if got is None:
                         continue
                     ms, its, failed = got
@@ -299,12 +304,14 @@ def main(argv=None):
                     if product == "gemm":
                         product = f"gemm ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage})"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
-                               solver=sim.solver.linear_solver, preconditioner=pre,
+                               solver=sim.solver.linear_solver, cg_matvec=sim.solver.cg_matvec, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, ms_per_step=ms,
                                robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its, unconverged=failed,
                                ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                     rows.append(row)
-                    print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {sim.solver.linear_solver} | {pre} | {product} | {ms:.3f} | "
+                    name = sim.solver.linear_solver
+                    name += f" ({sim.solver.cg_matvec})" if name == "fused-cg" else ""
+                    print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {name} | {pre} | {product} | {ms:.3f} | "
                           f"{1e3 * B / ms:.0f} | {its:.1f} | {failed} | {'-' if not its else f'{ms / its:.4f}'} | "
                           f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
                 del sim
