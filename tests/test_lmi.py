@@ -443,3 +443,21 @@ def test_pd_minus_feedback_without_feedback_decides_a0_itself(lift):
     d[7] = 0.5
     ok, _ = pd_minus_feedback(sp.diags(d).tocsc(), G, F, L, lift=lift)
     assert ok
+
+
+def test_deepen_gain_restores_depth_without_breaking_the_gain_bound():
+    """The SDP safeguard (lmi.deepen_gain) on a 1 x 1 certified set S + J(L) <= -depth, S = [[-1, s],
+    [s, -1]]: depth(L) = 1 - |s + L| exactly, the deepest point L = -s. A shallow L moves towards
+    -s just far enough; with a gain bound that -s breaks, the move stops inside the bound or,
+    when no move is both deep enough and bounded, fails with the bound named."""
+    s12 = 0.9
+    depth = lambda L: 1.0 - abs(s12 + float(np.asarray(L).ravel()[0]))
+    norm = lambda L: abs(float(np.asarray(L).ravel()[0]))
+    L0 = np.array([[0.0]])  # depth 0.1
+    assert lmi.deepen_gain(L0, np.array([[-s12]]), depth, 0.05)[1] == 0.0  # deep enough already
+    L, b = lmi.deepen_gain(L0, np.array([[-s12]]), depth, 0.5)
+    assert depth(L) >= 0.5 and b == 0.5 and np.isclose(L[0, 0], -0.45)
+    L, b = lmi.deepen_gain(L0, np.array([[-s12]]), depth, 0.5, norm, gain_bound=0.46)
+    assert depth(L) >= 0.5 and norm(L) <= 0.46
+    with pytest.raises(lmi.LMIInfeasible, match=r"breaks \|\|L\|\|_2 <= 0.2"):
+        lmi.deepen_gain(L0, np.array([[-s12]]), depth, 0.5, norm, gain_bound=0.2)

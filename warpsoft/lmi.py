@@ -829,15 +829,32 @@ def solve_gain_lmi(S_hat, m, r, to_true, objective="min_gain", target_hat=None, 
     need = tau if objective != "gain_bound" else 0.5 * max(float(t.value), 0.0)
     if objective == "gain_bound" and float(t.value) <= 0:
         raise LMIInfeasible(f"no certified gain with ||L||_2 <= {gain_bound:g} at this lambda")
-    d0 = depth(Lv)
-    blend = 0.0
-    if d0 < 0.5 * need:
-        for blend in (1e-6, 1e-4, 1e-3, 1e-2, 0.1, 0.5, 1.0):
-            Lb = (1 - blend) * Lv - blend * S12
-            if depth(Lb) >= 0.5 * need:
-                Lv = Lb
-                break
+    gain_norm = lambda Lh: float(np.linalg.norm(to_true(Lh), 2))
+    Lv, blend = deepen_gain(Lv, -S12, depth, 0.5 * need, gain_norm, gain_bound)
     return Lv, dict(status=prob.status, tau=tau, tau_max=tau_max, depth=depth(Lv), blend=blend)
+
+
+def deepen_gain(L, L_deep, depth, need, gain_norm=None, gain_bound=None,
+                blends=(1e-6, 1e-4, 1e-3, 1e-2, 0.1, 0.5, 1.0)):
+    """The SDP's safeguard: L itself if depth(L) >= need, else the first (1 - b) L + b L_deep of
+    `blends` that is (L_deep: the set's deepest point) and, with gain_bound, keeps gain_norm
+    within the bound (to the SDP's accuracy, 1e-6 relative, or L's own norm if that is larger).
+    Returns (gain, b); raises LMIInfeasible when no blend is both deep enough and within the
+    bound (an inaccurate SDP solution near a tight bound)."""
+    if depth(L) >= need:
+        return L, 0.0
+    limit = None if gain_bound is None else max(gain_bound * (1 + 1e-6), gain_norm(L))
+
+    def fits(Lb):
+        return limit is None or gain_norm(Lb) <= limit
+
+    for b in blends:
+        Lb = (1 - b) * L + b * L_deep
+        if depth(Lb) >= need and fits(Lb):
+            return Lb, b
+    raise LMIInfeasible(f"the gain SDP's solution is not certified deep enough (depth {depth(L):.3g} < {need:.3g})"
+                        + ("" if gain_bound is None else
+                           f" and moving it deeper breaks ||L||_2 <= {gain_bound:g}: loosen gain_bound or lambda"))
 
 
 def reduced_gain(test, objective="min_gain", target=None, gain_bound=None, tau_rel=1e-3):
