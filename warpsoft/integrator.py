@@ -61,6 +61,7 @@ log = logging.getLogger("warpsoft")
 LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg", "fused-cg")
 # initial guess -> solutions it extrapolates from (kernels/fem.py extrapolate_guess; 0: none, from zero)
 INITIAL_GUESSES = {"zero": 0, "previous": 1, "linear": 2, "quadratic": 3}
+GUESSLESS_SOLVERS = ("scipy-direct", "scipy-lagged-lu")  # overwrite dv without reading it: no guess to make
 DEVICE_SOLVERS = ("warp-cg", "fused-cg")  # the solvers whose step stays on the Warp device (capturable)
 
 
@@ -450,7 +451,7 @@ class ImplicitEuler:
         self.prepare(h)
         wp.copy(self.v_k, state_in.v)
         wp.copy(self.y, state_in.q)
-        if self.initial_guess != "previous":
+        if self.initial_guess != "previous" and self.linear_solver not in GUESSLESS_SOLVERS:
             wp.launch(k["extrapolate_guess"], m.num_nodes, device=dev,
                       inputs=[self.dv, self.dv_1, self.dv_2, INITIAL_GUESSES[self.initial_guess], self.step_counter])
         its = 0

@@ -242,9 +242,12 @@ class RotatedRestInverse:
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
             self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
-            # the product's input and output rows in the storage type, where it is not the state's
-            self.gemm_cast = None if same_type else tuple(
-                wp.zeros((self.num_robots, n), dtype=pscalar, device=dev) for _ in range(2))
+            # the product's input and output rows in the storage type, where it is not the state's,
+            # with the flat views of both sides of each conversion
+            self.gemm_cast = None
+            if not same_type:
+                x, y = (wp.zeros((self.num_robots, n), dtype=pscalar, device=dev) for _ in range(2))
+                self.gemm_cast = (x, y, (self.gemm_rows.flatten(), x.flatten()), (y.flatten(), self.t2_rows.flatten()))
             self.fused_layout = LAYOUT_NODES
         else:
             # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
@@ -306,13 +309,15 @@ class RotatedRestInverse:
         n = 3 * self.robot_nodes
         if self.product == "gemm":
             tm, tn, tk = self.tile
-            x, y = (self.gemm_rows, self.t2_rows) if self.gemm_cast is None else self.gemm_cast
-            if self.gemm_cast is not None:
-                wp.launch(cast_copy, x.size, device=m.device, inputs=[self.gemm_rows.flatten(), x.flatten()])
+            if self.gemm_cast is None:
+                x, y = self.gemm_rows, self.t2_rows
+            else:
+                x, y, to_storage, to_state = self.gemm_cast
+                wp.launch(cast_copy, x.size, device=m.device, inputs=list(to_storage))
             wp.launch_tiled(self.gemm, dim=[-(-self.num_robots // tm), -(-n // tn)], block_dim=self.block_dim,
                             device=m.device, inputs=[x, self.P, -(-n // tk), y])
             if self.gemm_cast is not None:
-                wp.launch(cast_copy, y.size, device=m.device, inputs=[y.flatten(), self.t2_rows.flatten()])
+                wp.launch(cast_copy, y.size, device=m.device, inputs=list(to_state))
             return False
         if self.product == "packed":
             T = self.packed_block
