@@ -122,15 +122,28 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
 
 
 @functools.lru_cache(maxsize=None)
-def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
+def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block, stage_x=False, blocks_per_group=1):
     """out += P x for a symmetric P stored as its upper-triangle blocks (block x block, zero past
     the last row), half the bytes of the full matrix. One thread block of `block` threads per
     stored block (I, J) and robot group g (launch dims (blocks, groups, block), block_dim =
     block): the block goes to shared memory once; lane c adds column c's dot with x_I to z_J
     and, off the diagonal, row c's dot with x_J to z_I. x is stored as for dense_apply, padded
     to whole blocks; rows are read in a rotated order so the lanes hit distinct banks. With
-    cg_step, thread (0, g, 0) also takes the fused CG's robot_step (as dense_apply)."""
+    cg_step, thread (0, g, 0) also takes the fused CG's robot_step (as dense_apply).
+
+    stage_x: the two segments x_I, x_J go to shared memory with the block (x then passed as the
+    2D scalar view (rows, groups RB) of the same array) and both inner loops are unrolled, so a
+    lane's 2 T products read shared memory only instead of T dependent loads from L1/L2 each.
+
+    blocks_per_group: W stored blocks per thread block (W T threads, launch dims
+    (ceil(blocks / W), groups, W T)): the W blocks go to shared memory as one tile, each lane
+    group of T threads takes one, x is read from global memory in unrolled loops (independent
+    loads). More threads per thread block, for occupancy where one warp per block limits it."""
     T = int(block)
+    if int(blocks_per_group) > 1:
+        return _packed_grouped_kernel(scalar, pscalar, int(robots_per_thread), T, int(blocks_per_group))
+    if stage_x:
+        return _packed_staged_kernel(scalar, pscalar, int(robots_per_thread), T)
     RB = int(robots_per_thread)
     vecRB = wp.types.vector(RB, scalar)
     robot_step = robot_step_func(scalar)
@@ -170,6 +183,99 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block):
             add_to_group(out, acc2, g, num_robots, n, I * T + c)
 
     return packed_symmetric_apply
+
+
+def _packed_staged_kernel(scalar, pscalar, RB, T):
+    """packed_symmetric_kernel's stage_x form (see there)."""
+    vecRB = wp.types.vector(RB, scalar)
+    robot_step = robot_step_func(scalar)
+
+    @wp.func
+    def add_to_group(out: wp.array(dtype=scalar), acc: vecRB, g: int, num_robots: int, n: int, i: int):
+        if i < n:
+            for q in range(RB):
+                b = g * RB + q
+                if b < num_robots:
+                    wp.atomic_add(out, b * n + i, acc[q])
+
+    @wp.kernel(module="unique", module_options={"max_unroll": T * RB})
+    def packed_staged_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
+                            block_col: wp.array(dtype=wp.int32), x: wp.array2d(dtype=scalar), n: int,
+                            groups: int, num_robots: int, out: wp.array(dtype=scalar),
+                            cg_S: wp.array2d(dtype=scalar), cg_F: wp.array(dtype=wp.int32), cg_tol_sq: scalar,
+                            cg_step: int):
+        k, g, c = wp.tid()
+        if cg_step != 0 and k == 0 and c == 0:
+            for q in range(RB):
+                if g * RB + q < num_robots:
+                    robot_step(g * RB + q, cg_S, cg_F, cg_tol_sq, num_robots)
+        I = block_row[k]
+        J = block_col[k]
+        a = wp.tile_load(Pb, shape=(T, T), offset=(k * T, 0), storage="shared")
+        xi = wp.tile_load(x, shape=(T, RB), offset=(I * T, g * RB), storage="shared")
+        xj = wp.tile_load(x, shape=(T, RB), offset=(J * T, g * RB), storage="shared")
+        acc = vecRB()
+        for r in range(T):
+            arc = scalar(a[r, c])
+            for q in range(RB):
+                acc[q] = acc[q] + arc * xi[r, q]
+        add_to_group(out, acc, g, num_robots, n, J * T + c)
+        if I != J:
+            acc2 = vecRB()
+            for t in range(T):
+                cc = (t + c) % T
+                act = scalar(a[c, cc])
+                for q in range(RB):
+                    acc2[q] = acc2[q] + act * xj[cc, q]
+            add_to_group(out, acc2, g, num_robots, n, I * T + c)
+
+    return packed_staged_apply
+
+
+def _packed_grouped_kernel(scalar, pscalar, RB, T, W):
+    """packed_symmetric_kernel's blocks_per_group form (see there)."""
+    vecRB = wp.types.vector(RB, scalar)
+    robot_step = robot_step_func(scalar)
+    WT = W * T
+
+    @wp.func
+    def add_to_group(out: wp.array(dtype=scalar), acc: vecRB, g: int, num_robots: int, n: int, i: int):
+        if i < n:
+            for q in range(RB):
+                b = g * RB + q
+                if b < num_robots:
+                    wp.atomic_add(out, b * n + i, acc[q])
+
+    @wp.kernel(module="unique", module_options={"max_unroll": T * RB})
+    def packed_grouped_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
+                             block_col: wp.array(dtype=wp.int32), x: wp.array(dtype=vecRB), n: int,
+                             groups: int, num_robots: int, out: wp.array(dtype=scalar),
+                             cg_S: wp.array2d(dtype=scalar), cg_F: wp.array(dtype=wp.int32), cg_tol_sq: scalar,
+                             cg_step: int):
+        kk, g, t = wp.tid()
+        if cg_step != 0 and kk == 0 and t == 0:
+            for q in range(RB):
+                if g * RB + q < num_robots:
+                    robot_step(g * RB + q, cg_S, cg_F, cg_tol_sq, num_robots)
+        a = wp.tile_load(Pb, shape=(WT, T), offset=(kk * WT, 0), storage="shared")
+        w = t // T
+        c = t - w * T
+        k = kk * W + w
+        if k < block_row.shape[0]:
+            I = block_row[k]
+            J = block_col[k]
+            acc = vecRB()
+            for r in range(T):
+                acc = acc + scalar(a[w * T + r, c]) * x[(I * T + r) * groups + g]
+            add_to_group(out, acc, g, num_robots, n, J * T + c)
+            if I != J:
+                acc2 = vecRB()
+                for u in range(T):
+                    cc = (u + c) % T
+                    acc2 = acc2 + scalar(a[w * T + c, cc]) * x[(J * T + cc) * groups + g]
+                add_to_group(out, acc2, g, num_robots, n, I * T + c)
+
+    return packed_grouped_apply
 
 
 @functools.lru_cache(maxsize=None)

@@ -180,6 +180,9 @@ def main(argv=None):
                     help="one robot on CUDA: the dense inverse's storage types compared (gemv and packed)")
     ap.add_argument("--packed-block", type=int, default=None,
                     help="one robot on CUDA: the packed product's block size (RotatedRestInverse packed_block; default 32)")
+    ap.add_argument("--packed-x", nargs="*", default=["global"], choices=["global", "shared"],
+                    help="one robot on CUDA: where the packed product reads its x segments from, compared "
+                         "(RotatedRestInverse packed_stage_x)")
     ap.add_argument("--gemm", nargs="*", default=["64x64x32:128"],
                     help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage] "
                          "(storage: float32 or float64, default the state's type)")
@@ -215,9 +218,11 @@ def main(argv=None):
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for (solver, pre, product, graph, f), guess, storage in itertools.product(
+            for (solver, pre, product, graph, f), guess, storage, px in itertools.product(
                     variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs, a.solvers, fused, a.two_level),
-                    a.initial_guess, a.single_storage):
+                    a.initial_guess, a.single_storage, a.packed_x):
+                if px != a.packed_x[0] and product != "packed":
+                    continue  # where x is read from matters to the packed product only
                 if product in ("-", "gemv", "packed") and product not in a.single_products and solver != "scipy-lagged-lu":
                     continue
                 if storage != a.single_storage[0] and product not in ("gemv", "packed"):
@@ -226,8 +231,11 @@ def main(argv=None):
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product in ("gemv", "packed") else "auto")
                 opts.update(initial_guess=guess, preconditioner_storage=storage)
-                if product == "packed" and a.packed_block is not None:
-                    opts.update(preconditioner_options=dict(packed_block=a.packed_block))
+                if product == "packed":
+                    popts = dict(packed_stage_x=px == "shared")
+                    if a.packed_block is not None:
+                        popts.update(packed_block=a.packed_block)
+                    opts.update(preconditioner_options=popts)
                 if pre == "rotated-two-level":
                     opts.update(coarse_modes=int(product[2:]))
                 if f is not None:
@@ -235,6 +243,7 @@ def main(argv=None):
                 fcfg = "-" if f is None else " ".join(map(str, f))
                 if product in ("gemv", "packed"):
                     block = f", {a.packed_block}x{a.packed_block} blocks" if product == "packed" and a.packed_block else ""
+                    block += ", x staged" if product == "packed" and px == "shared" else ""
                     product = f"{product} ({storage}{block})"
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)

@@ -231,20 +231,25 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
     assert isinstance(sim.solver.preconditioner, BlockJacobi)
 
 
-@pytest.mark.parametrize("robots_per_thread,product,storage",
-                         [(None, "gemv", "float64"), (2, "gemv", "float64"), (None, "gemm", "float64"),
-                          (None, "gemm", "float32"), (None, "packed", "float64"), (2, "packed", "float64")])
-def test_batched_dense_product_matches_numpy(device, robots_per_thread, product, storage):
+@pytest.mark.parametrize("robots_per_thread,product,storage,stage_x,group",
+                         [(None, "gemv", "float64", False, 1), (2, "gemv", "float64", False, 1),
+                          (None, "gemm", "float64", False, 1), (None, "gemm", "float32", False, 1),
+                          (None, "packed", "float64", False, 1), (2, "packed", "float64", False, 1),
+                          (None, "packed", "float64", True, 1), (2, "packed", "float64", True, 1),
+                          (2, "packed", "float64", False, 4)])
+def test_batched_dense_product_matches_numpy(device, robots_per_thread, product, storage, stage_x, group):
     """z_b = R_b A_0^{-1} R_b^T r_b for every robot b of a batch, whatever the grouping of robots
     per thread (2 per thread leaves a padded group of one), the tiles of the gemm product
     (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles; with float32
     storage in a float64 state, its rows converted to float32 and back) or the packed
-    upper-triangle blocks (8 x 8, the last one partial)."""
+    upper-triangle blocks (8 x 8, the last one partial), with x read from global memory or
+    staged in shared memory, one block or 4 per thread block (the last group partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
     sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-10)
     s, m = sim.solver, sim.model
     P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage=storage, robots_per_thread=robots_per_thread,
-                                              product=product, tile=(8, 2, 4), packed_block=8)
+                                              product=product, tile=(8, 2, 4), packed_block=8,
+                                              packed_stage_x=stage_x, packed_blocks_per_group=group)
     assert P.product == product
     sim.run(0.05, tensions=[0.2, 0.1, 0.0, 0.3, 0.05])  # bent: the nodal rotations are not the identity
     R = P.R.numpy()

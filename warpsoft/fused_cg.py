@@ -125,16 +125,23 @@ class FusedCG:
                                          self.node_robot, self.S, self.F, self.condition,
                                          self.max_iterations, self.num_robots, m.num_nodes])
 
+    def _update(self, x):
+        """The recurrences (kernels/cg.py cg_update) and the preconditioner's input."""
+        self._launch_nodes("cg_update", [self.PA, self.Y, self.PB, self.YB, self.w, x, self.r, self.p, self.s,
+                                         self.y,
+                                         self.node_robot, self.robot_start, self.S, self.F, self.max_iterations,
+                                         self.num_robots, self.nodes_per_robot, self.groups, self.model.num_nodes,
+                                         self.inp_flat, self.inp_nodes])
+
+    def iteration(self, x):
+        """One CG iteration's launches (update, product, matrix product; no loop test of its own)."""
+        self._update(x)
+        self._precondition()
+        self._matvec()
+
     def _iterations(self, x):
-        N = self.model.num_nodes
         for _ in range(self.unroll):
-            self._launch_nodes("cg_update", [self.PA, self.Y, self.PB, self.YB, self.w, x, self.r, self.p, self.s,
-                                             self.y,
-                                             self.node_robot, self.robot_start, self.S, self.F, self.max_iterations,
-                                             self.num_robots, self.nodes_per_robot, self.groups, N, self.inp_flat,
-                                             self.inp_nodes])
-            self._precondition()
-            self._matvec()
+            self.iteration(x)
 
     def solve(self, b, x, counts=None):
         """Solve A x = b in place from the initial guess x (device arrays of vec3, one per node).

@@ -180,6 +180,10 @@ class RotatedRestInverse:
         tile: (robots, DOFs, inner) of one thread block's tile in the gemm product
             [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric).
         packed_block: the block size of the packed product (its threads per block).
+        packed_stage_x: the packed product also stages its two x segments in shared memory and
+            unrolls its loops (kernels/precond.py packed_symmetric_kernel stage_x).
+        packed_blocks_per_group: stored blocks per thread block of the packed product (its
+            blocks_per_group; above 1 its x is read from global memory, whatever packed_stage_x).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
         block_dim: threads per block of the gemm product.
     """
@@ -188,7 +192,8 @@ class RotatedRestInverse:
     fused_PB = fused_YB = None
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
-                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32):
+                 tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32, packed_stage_x=False,
+                 packed_blocks_per_group=1):
         m = self.model = solver.model
         self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
@@ -224,7 +229,11 @@ class RotatedRestInverse:
             self.P = wp.array(blocks.reshape(-1, T), dtype=pscalar, device=m.device)
             self.block_row = wp.array(I.astype(np.int32), dtype=wp.int32, device=m.device)
             self.block_col = wp.array(J.astype(np.int32), dtype=wp.int32, device=m.device)
-            self.packed = packed_symmetric_kernel(m.scalar, pscalar, RB, T)
+            self.packed_group = int(packed_blocks_per_group)
+            if self.packed_group < 1:
+                raise ModelError(f"packed_blocks_per_group must be >= 1; got {packed_blocks_per_group}")
+            self.packed_stage_x = bool(packed_stage_x) and self.packed_group == 1
+            self.packed = packed_symmetric_kernel(m.scalar, pscalar, RB, T, self.packed_stage_x, self.packed_group)
             rows = nb * T
         else:
             self.P = wp.array(A0inv, dtype=pscalar, device=m.device)
@@ -253,6 +262,7 @@ class RotatedRestInverse:
             # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
             self.t1 = wp.zeros(rows * self.groups, dtype=self.kernels["vecRB"], device=dev)
             self.t1_flat = self.t1.view(m.scalar).flatten()
+            self.t1_2d = self.t1_flat.reshape((rows, self.groups * RB))  # the staged packed product's x
             self.t2_flat = self.t2.view(m.scalar).flatten()
             self.fused_layout = LAYOUT_INTERLEAVED
             self._no_cg = (wp.zeros((1, NUM_SCALARS), dtype=m.scalar, device=dev), wp.zeros(1, dtype=wp.int32, device=dev))
@@ -320,9 +330,11 @@ class RotatedRestInverse:
                 wp.launch(cast_copy, y.size, device=m.device, inputs=list(to_state))
             return False
         if self.product == "packed":
-            T = self.packed_block
-            wp.launch(self.packed, (self.block_row.shape[0], self.groups, T), block_dim=T, device=m.device,
-                      inputs=[self.P, self.block_row, self.block_col, self.t1, n, self.groups, self.num_robots,
+            T, W = self.packed_block, self.packed_group
+            wp.launch(self.packed, (-(-self.block_row.shape[0] // W), self.groups, W * T), block_dim=W * T,
+                      device=m.device,
+                      inputs=[self.P, self.block_row, self.block_col, self.t1_2d if self.packed_stage_x else self.t1,
+                              n, self.groups, self.num_robots,
                               self.t2_flat, S, F, m.scalar(tol_sq), cg_step])
         else:
             wp.launch(self.kernels["dense_apply"], (self.chunks, self.groups, n), device=m.device,

@@ -1,0 +1,155 @@
+"""Where the time of a fused-CG iteration goes, for one robot (run it through the device tool).
+
+The step of one 1577-node trunk is latency-bound on a GPU (BENCHMARKS.md): its CG iteration
+costs several times the bytes it moves. This script times each launch of an iteration alone,
+replayed `--reps` times from one CUDA graph (so a figure is the kernel's duration plus the
+graph's gap between dependent kernels, as inside the solve), for the variants that aim at
+that latency:
+
+- the vector kernels (cg_update, cg_matvec) at several threads per block (`--block-dims`),
+  and the matrix product as one thread per node ("rows") or per nonzero block ("blocks");
+- the packed dense product (`--packed T:x`, x "global", "shared" or "wN": its block size, and
+  where its x segments are read from or how many blocks one thread block takes;
+  RotatedRestInverse packed_block, packed_stage_x, packed_blocks_per_group);
+- two references: an empty kernel (the graph's cost per dependent launch) and one read of the
+  packed inverse by a plain streaming kernel (what its bytes cost at this card's bandwidth).
+
+It also times the whole captured step (median of `--steps`) and reports the part of it outside
+the CG iterations (assembly, rotations, right-hand side, initial guess, loop tests).
+
+    python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache .gpu/eq
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+import warpsoft as ws
+from warpsoft.fused_cg import FusedCG
+from warpsoft.preconditioner import RotatedRestInverse
+
+from bench_gpu import equilibrium_positions, robot_for
+from bench_step import time_steps
+
+
+@wp.kernel
+def empty_kernel(a: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    if i < 0:
+        a[0] = 1.0
+
+
+@wp.kernel
+def stream_read(a: wp.array(dtype=wp.vec4), out: wp.array(dtype=wp.float32)):
+    # one thread per vec4: the loads must stay (a result is written when it is not finite)
+    i = wp.tid()
+    v = a[i]
+    s = v[0] + v[1] + v[2] + v[3]
+    if not wp.isfinite(s):
+        out[0] = s
+
+
+def per_launch_us(fn, device, reps, replays=15):
+    """Median time of one call of `fn` [us] over `replays` replays of a graph holding `reps` calls."""
+    fn()
+    wp.synchronize_device(device)
+    if device.is_cpu:  # no graphs: plain calls
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            for _ in range(reps):
+                fn()
+            wp.synchronize_device(device)
+            ts.append(time.perf_counter() - t)
+        return 1e6 * float(np.median(ts)) / reps
+    with wp.ScopedCapture(device) as cap:
+        for _ in range(reps):
+            fn()
+    wp.capture_launch(cap.graph)
+    wp.synchronize_device(device)
+    ts = []
+    for _ in range(replays):
+        t = time.perf_counter()
+        wp.capture_launch(cap.graph)
+        wp.synchronize_device(device)
+        ts.append(time.perf_counter() - t)
+    return 1e6 * float(np.median(ts)) / reps
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--size", default="1550", choices=["1k-tets", "700", "1550"])
+    ap.add_argument("--dtype", default="float64", choices=["float32", "float64"])
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--reps", type=int, default=200, help="launches per graph")
+    ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--block-dims", type=int, nargs="*", default=[32, 64, 128, 256])
+    ap.add_argument("--packed", nargs="*", default=["32:global", "32:shared", "64:global", "64:shared", "32:w4"],
+                    help="packed products timed, as block:x with x global, shared (x staged) or wN (N blocks "
+                         "per thread block)")
+    ap.add_argument("--equilibrium-cache", default=None)
+    a = ap.parse_args(argv)
+    dev = wp.get_device(a.device)
+    robot = robot_for(a.size)
+    q_eq = equilibrium_positions(robot, a.size, a.equilibrium_cache)
+    u = np.full(robot.num_cables, 0.05)
+    sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, linear_solver="fused-cg",
+                       preconditioner="rotated-rest-inverse", preconditioner_product="packed", initial_positions=q_eq)
+    for _ in range(3):
+        sim.step(u)
+    sec, its, _ = time_steps(sim, u, a.steps)
+    step_us = 1e6 * sec
+    s, m = sim.solver, sim.model
+    x = wp.zeros(m.num_nodes, dtype=m.vec3, device=dev)  # scratch: the timed launches write it
+    print(f"# {time.strftime('%Y-%m-%d')}, {dev.name} ({a.device}), warp {wp.__version__}, ~{a.size} trunk "
+          f"({m.num_nodes} nodes, {m.nnzb} nonzero blocks), {a.dtype}, {a.reps} launches per graph")
+    print(f"# captured step: {step_us:.1f} us, {its:.1f} CG iterations per step")
+    print("| launch | variant | us per launch |")
+    print("| --- | --- | --- |")
+
+    def row(name, variant, us):
+        print(f"| {name} | {variant} | {us:.2f} |", flush=True)
+        return us
+
+    sink = wp.zeros(1, dtype=wp.float32, device=dev)
+    row("empty kernel", "1 thread", per_launch_us(lambda: wp.launch(empty_kernel, 1, inputs=[sink], device=dev),
+                                                  dev, a.reps))
+    P0 = s.preconditioner
+    flat = P0.P.flatten()
+    if flat.dtype == wp.float32 and flat.size % 4 == 0:
+        v4 = flat.reshape((flat.size // 4, 4)).view(wp.vec4)
+        us = per_launch_us(lambda: wp.launch(stream_read, v4.size, inputs=[v4, sink], device=dev), dev, a.reps)
+        row("stream read of the packed inverse", f"{flat.size * 4 / 1e6:.1f} MB, {flat.size * 4 / us / 1e3:.0f} GB/s",
+            us)
+    cg = s._fused
+    base = {}
+    for mv in ("rows", "blocks"):
+        for bd in a.block_dims:
+            f = FusedCG(s, a.tol, s.max_iterations, block_dim=bd, matvec=mv)
+            if mv == "rows":
+                base[bd] = row("cg_update", f"{bd} threads per block", per_launch_us(lambda: f._update(x), dev, a.reps))
+            row(f"cg_matvec ({mv})", f"{bd} threads per block", per_launch_us(f._matvec, dev, a.reps))
+            row(f"iteration ({mv} matvec)", f"{bd} threads per block", per_launch_us(lambda: f.iteration(x), dev, a.reps))
+    it_us = per_launch_us(lambda: cg.iteration(x), dev, a.reps)
+    row("iteration (the solver's own)", f"{cg.matvec}, {cg.block_dim} threads per block", it_us)
+    row("outside the CG iterations", "step - iterations x iteration", step_us - its * it_us)
+    for spec in a.packed:
+        T, where = spec.split(":")
+        W = int(where[1:]) if where.startswith("w") else 1
+        P = RotatedRestInverse(s, sim.dt, product="packed", packed_block=int(T), packed_stage_x=where == "shared",
+                               packed_blocks_per_group=W)
+        s.preconditioner = P
+        f = FusedCG(s, a.tol, s.max_iterations, block_dim=cg.block_dim, matvec=cg.matvec)
+        row("packed product", f"{T}x{T} blocks, x {where}", per_launch_us(f._precondition, dev, a.reps))
+        row("iteration with it", f"{T}x{T} blocks, x {where}", per_launch_us(lambda: f.iteration(x), dev, a.reps))
+        s.preconditioner = P0
+        print(f"[{time.strftime('%H:%M:%S')}] done {spec}", file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":
+    main()
