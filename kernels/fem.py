@@ -291,9 +291,10 @@ def fem_kernels(scalar):
 
     @wp.kernel(module="unique")
     def advance_step(step: wp.array(dtype=wp.int32)):
-        # step[0]: steps since reset_counter; step[1]: solutions since reset_history, capped at 3
+        # step[0]: steps since reset_counter; step[1]: solutions since reset_history (capped, never
+        # overflowing; the guesses read min(step[1], solutions they use))
         step[0] = step[0] + 1
-        step[1] = wp.min(step[1] + 1, 3)
+        step[1] = wp.min(step[1] + 1, 1 << 30)
 
     @wp.kernel(module="unique")
     def extrapolate_guess(dv: wp.array(dtype=vec3), dv_1: wp.array(dtype=vec3), dv_2: wp.array(dtype=vec3),

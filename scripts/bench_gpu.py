@@ -36,6 +36,7 @@ import warp as wp
 
 import warpsoft as ws
 from warpsoft.batch import batch
+from warpsoft.integrator import GUESSLESS_SOLVERS
 
 from bench_step import generated_trunk, time_steps
 
@@ -173,9 +174,10 @@ def main(argv=None):
     ap.add_argument("--single-products", nargs="*", default=["-", "gemv", "packed"], choices=["-", "gemv", "packed"],
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
                          "rotated rest inverse's products); --two-level adds the two-level ones")
-    ap.add_argument("--initial-guess", nargs="*", default=["auto"], choices=["auto", "zero", "previous", "linear", "quadratic"],
-                    help="the CG's initial guesses compared for one robot (ImplicitEuler initial_guess); "
-                         "the batches take the first")
+    ap.add_argument("--initial-guess", nargs="*", default=["auto"],
+                    choices=["auto", "zero", "previous", "linear", "quadratic", "projection"],
+                    help="the CG's initial guesses compared (ImplicitEuler initial_guess; on the CPU the "
+                         "batches take the first)")
     ap.add_argument("--single-storage", nargs="*", default=["float32"], choices=["float32", "float64"],
                     help="one robot on CUDA: the dense inverse's storage types compared (gemv and packed)")
     ap.add_argument("--packed-block", type=int, default=None,
@@ -241,6 +243,7 @@ def main(argv=None):
                 if f is not None:
                     opts.update(cg_unroll=f[0], cg_matvec=f[1], cg_block_dim=f[2])
                 fcfg = "-" if f is None else " ".join(map(str, f))
+                guess_label = "-" if solver in GUESSLESS_SOLVERS else guess  # the direct and lagged-LU solves take none
                 if product in ("gemv", "packed"):
                     block = f", {a.packed_block}x{a.packed_block} blocks" if product == "packed" and a.packed_block else ""
                     block += ", x staged" if product == "packed" and px == "shared" else ""
@@ -260,14 +263,14 @@ def main(argv=None):
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
                 print(f"| ~{key} | {row['nodes']} | {row['tets']} | {dtype} | {solver} | {pre} | {product} | {graph} | "
-                      f"{fcfg} | {guess} | "
+                      f"{fcfg} | {guess_label} | "
                       f"{ms:.3f} | {its:.1f} | {failed} | "
                       f"{'-' if not its else f'{ms / its:.4f}'} | {'-' if floor is None else f'{floor:.4f}'} |",
                       flush=True)
                 del sim
-    print("\n| trunk | dtype | B | nodes in batch | solver | preconditioner | product | ms/step | robot-steps/s | CG it/step "
-          "| unconverged | ms per CG it | floor per CG it [ms] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("\n| trunk | dtype | B | nodes in batch | solver | preconditioner | product | initial guess | ms/step "
+          "| robot-steps/s | CG it/step | unconverged | ms per CG it | floor per CG it [ms] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.batch_meshes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)  # every robot starts there
@@ -279,30 +282,31 @@ def main(argv=None):
                 # gemm: the stored inverse in the state's type unless a --gemm variant says otherwise
                 # fused-cg once per --cg-matvec (a thread per node row, or per nonzero block: coalesced reads)
                 matvecs = lambda solver: a.cg_matvec if solver == "fused-cg" else ["rows"]
-                configs = [(None, None, None, None, {}, "rows")] if dev.is_cpu else [
-                    (solver, "rotated-rest-inverse", p, storage, g, mv)
+                configs = [(None, None, None, None, {}, "rows", a.initial_guess[0])] if dev.is_cpu else [
+                    (solver, "rotated-rest-inverse", p, storage, g, mv, guess)
+                    for guess in a.initial_guess
                     for solver in a.solvers for mv in matvecs(solver) for p in a.products
                     for storage, g in (gemm_options(a.gemm, dtype) if p == "gemm" else [("float32", {})])] + [
-                    (solver, "rotated-two-level", k, None, {}, mv) for solver in a.solvers for mv in matvecs(solver)
-                    for k in a.two_level]
+                    (solver, "rotated-two-level", k, None, {}, mv, guess) for guess in a.initial_guess
+                    for solver in a.solvers for mv in matvecs(solver) for k in a.two_level]
                 opts = dict(initial_guess=a.initial_guess[0])
                 if not dev.is_cpu:
                     opts.update(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
-                for solver, pre, product, storage, pre_opts, mv in configs:
+                for solver, pre, product, storage, pre_opts, mv, guess in configs:
                     if pre == "rotated-two-level":  # "product": its coarse_modes
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product,
-                                             preconditioner_options={}, cg_matvec=mv)
+                                             preconditioner_options={}, cg_matvec=mv, initial_guess=guess)
                         sim.reset(positions=layout.join([q_eq] * B))
                     elif product is not None:
                         # the same simulator (model, batch) with another solver: new preconditioner, captures
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, preconditioner_product=product,
                                              preconditioner_storage=storage, preconditioner_options=pre_opts,
-                                             cg_matvec=mv)
+                                             cg_matvec=mv, initial_guess=guess)
                         sim.reset(positions=layout.join([q_eq] * B))
-                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts}")
+                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts} {guess}")
                     if got is None:
                         continue
                     ms, its, failed = got
@@ -314,13 +318,15 @@ def main(argv=None):
                         product = f"gemm ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage})"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, cg_matvec=sim.solver.cg_matvec, preconditioner=pre,
-                               product=product, storage=storage, graph=sim.graph, ms_per_step=ms,
+                               product=product, storage=storage, graph=sim.graph, initial_guess=sim.solver.initial_guess,
+                               ms_per_step=ms,
                                robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its, unconverged=failed,
                                ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                     rows.append(row)
                     name = sim.solver.linear_solver
                     name += f" ({sim.solver.cg_matvec})" if name == "fused-cg" else ""
-                    print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {name} | {pre} | {product} | {ms:.3f} | "
+                    print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {name} | {pre} | {product} | "
+                          f"{'-' if name in GUESSLESS_SOLVERS else sim.solver.initial_guess} | {ms:.3f} | "
                           f"{1e3 * B / ms:.0f} | {its:.1f} | {failed} | {'-' if not its else f'{ms / its:.4f}'} | "
                           f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
                 del sim

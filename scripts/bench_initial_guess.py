@@ -17,7 +17,7 @@ import warpsoft as ws
 
 from bench_gpu import equilibrium_positions, robot_for
 
-GUESSES = ("zero", "previous", "linear", "quadratic")
+GUESSES = ("zero", "previous", "linear", "quadratic", "projection")
 
 
 def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6):

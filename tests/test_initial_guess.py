@@ -1,8 +1,11 @@
-"""The iterative solves' initial guess (ImplicitEuler initial_guess, kernels/fem.py extrapolate_guess).
+"""The iterative solves' initial guess (ImplicitEuler initial_guess, kernels/fem.py extrapolate_guess,
+warpsoft.guess / kernels/guess.py for "projection").
 
-Independent truths: polynomial extrapolation is exact on polynomials of its degree; the guess
-must not change the solution beyond the solve's tolerance; on smooth motion a better guess
-cannot need more iterations than starting from zero."""
+Independent truths: polynomial extrapolation is exact on polynomials of its degree; the
+projection reproduces any combination of the solutions it keeps and equals the Galerkin
+solution computed in numpy from them (a second formulation); the guess must not change the
+solution beyond the solve's tolerance; on smooth motion a better guess cannot need more
+iterations than starting from zero."""
 import numpy as np
 import pytest
 import warp as wp
@@ -40,7 +43,7 @@ def test_extrapolation_is_exact_on_polynomials_of_its_degree_and_uses_only_the_h
             np.testing.assert_allclose(s.dv.numpy(), seq(k + 1) if order else 0 * a, rtol=1e-10, atol=1e-10)
         s.dv.assign(seq(k + 1).astype(m.np_dtype))  # the step's solve overwrites the guess with s_{k+1}
         wp.launch(m.kernels["advance_step"], 1, device=m.device, inputs=[s.step_counter])
-    assert int(s.step_counter.numpy()[1]) == 3
+    assert int(s.step_counter.numpy()[1]) == 5  # counted on (the extrapolation reads at most 3)
 
 
 def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations(device):
@@ -55,7 +58,106 @@ def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations
     for guess in ("previous", "linear", "quadratic"):
         assert np.abs(runs[guess] - runs["zero"]).max() <= 1e-6 * d, guess
     assert its["quadratic"] <= its["linear"] < its["zero"] and its["previous"] <= its["zero"], its
-    with pytest.raises(ws.ModelError, match="initial_guess must be 'auto' or one of"):
+    with pytest.raises(ws.ModelError, match="initial_guess must be 'auto', 'projection' or one of"):
         ws.Simulator(beam(), dt=0.01, initial_guess="cubic")
     assert ws.Simulator(beam(), dt=0.01).solver.initial_guess == "quadratic"
     assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "linear"
+
+
+def _assembled(device, dtype="float64", robots=1):
+    """A simulator of `robots` beams after a few bent steps (its step matrix assembled there)."""
+    from warpsoft.batch import batch
+
+    robot = beam() if robots == 1 else batch([beam(E) for E in np.linspace(2e5, 6e5, robots)])[0]
+    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver="fused-cg",
+                       initial_guess="projection", guess_history=4)
+    sim.run(0.03, tensions=[0.2] * robot.num_cables)
+    return sim
+
+
+def _record(sim, xs):
+    s, m = sim.solver, sim.model
+    s.reset_history()
+    for x in xs:
+        s.dv.assign(x.astype(m.np_dtype))
+        s.guess.record(s.dv)
+        wp.launch(m.kernels["advance_step"], 1, device=m.device, inputs=[s.step_counter])
+
+
+def test_projection_reproduces_combinations_of_its_solutions_and_matches_numpy_galerkin(device):
+    """With solutions x_1..x_4 recorded (as differences) and b = A sum a_j x_j, the guess is
+    sum a_j x_j; with a random b it is S (S^T A S)^{-1} S^T b, S = [x_1 .. x_4] (numpy); with
+    more solutions than kept, only the last 4 count; with none since the reset, zero."""
+    sim = _assembled(device)
+    s, m = sim.solver, sim.model
+    A = s._scipy_matrix().toarray()
+    n = m.num_nodes
+    rng = np.random.default_rng(11)
+    xs = [rng.standard_normal((n, 3)) for _ in range(6)]
+    _record(sim, xs)
+    S = np.array([x.ravel() for x in xs[-4:]]).T
+    for b in (A @ (S @ np.array([0.5, -1.0, 2.0, 0.25])), rng.standard_normal(3 * n)):
+        s.rhs.assign(b.reshape(n, 3).astype(m.np_dtype))
+        s.guess.project(m.A, s.rhs, s.dv)
+        ref = S @ np.linalg.solve(S.T @ A @ S, S.T @ b)
+        np.testing.assert_allclose(s.dv.numpy().ravel(), ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+    s.reset_history()
+    s.guess.project(m.A, s.rhs, s.dv)
+    assert not np.any(s.dv.numpy())
+
+
+def test_projection_drops_dependent_solutions(device):
+    """The same solution recorded twice, then a third: the zero difference is dropped and the
+    guess is the projection on the two distinct ones (no NaN)."""
+    sim = _assembled(device)
+    s, m = sim.solver, sim.model
+    A = s._scipy_matrix().toarray()
+    rng = np.random.default_rng(12)
+    x1, x2 = (rng.standard_normal((m.num_nodes, 3)) for _ in range(2))
+    _record(sim, [x1, x1, x2])
+    b = rng.standard_normal(3 * m.num_nodes)
+    s.rhs.assign(b.reshape(-1, 3))
+    s.guess.project(m.A, s.rhs, s.dv)
+    S = np.array([x1.ravel(), x2.ravel()]).T
+    ref = S @ np.linalg.solve(S.T @ A @ S, S.T @ b)
+    np.testing.assert_allclose(s.dv.numpy().ravel(), ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
+
+
+def test_projection_is_per_robot_in_a_batch(device):
+    """Three beams of different stiffness as one batch: robot k's guess is the numpy Galerkin
+    solution of its own block, from its own solutions."""
+    sim = _assembled(device, robots=3)
+    s, m = sim.solver, sim.model
+    A = s._scipy_matrix().toarray()
+    offs = np.asarray(m.batch_dof_offsets)
+    rng = np.random.default_rng(13)
+    xs = [rng.standard_normal((m.num_nodes, 3)) for _ in range(3)]
+    _record(sim, xs)
+    b = rng.standard_normal(3 * m.num_nodes)
+    s.rhs.assign(b.reshape(-1, 3))
+    s.guess.project(m.A, s.rhs, s.dv)
+    got = s.dv.numpy().ravel()
+    for k in range(3):
+        sl = slice(offs[k], offs[k + 1])
+        S = np.array([x.ravel()[sl] for x in xs]).T
+        Ak = A[sl, sl]
+        ref = S @ np.linalg.solve(S.T @ Ak @ S, S.T @ b[sl])
+        np.testing.assert_allclose(got[sl], ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_projection_reaches_the_same_solution_in_fewer_iterations(device, dtype):
+    """The beam under a cable ramp: the projected guess gives the positions of the quadratic
+    (float32: linear) one to the tolerance's scale, in fewer CG iterations; it runs captured too."""
+    tol = 1e-8 if dtype == "float64" else 1e-5
+    runs, its = {}, {}
+    for guess in ("auto", "projection"):
+        sim = ws.Simulator(beam(), dt=0.01, device=device, dtype=dtype, linear_solver="fused-cg", tol=tol,
+                           initial_guess=guess)
+        tr = sim.run(0.3, tensions=lambda t, state: [min(t, 0.2)])
+        runs[guess], its[guess] = tr.positions, sim.solver.total_iterations
+    d = np.abs(runs["auto"][-1] - runs["auto"][0]).max()
+    assert np.abs(runs["projection"] - runs["auto"]).max() <= (1e-6 if dtype == "float64" else 1e-3) * d
+    assert its["projection"] < its["auto"], its
+    with pytest.raises(ws.ModelError, match="guess_history must be between 1 and 16"):
+        ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg", initial_guess="projection", guess_history=0)

@@ -61,6 +61,7 @@ log = logging.getLogger("warpsoft")
 LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg", "fused-cg")
 # initial guess -> solutions it extrapolates from (kernels/fem.py extrapolate_guess; 0: none, from zero)
 INITIAL_GUESSES = {"zero": 0, "previous": 1, "linear": 2, "quadratic": 3}
+PROJECTION = "projection"  # warpsoft.guess.ProjectionGuess: the Galerkin projection on the last solutions
 GUESSLESS_SOLVERS = ("scipy-direct", "scipy-lagged-lu")  # overwrite dv without reading it: no guess to make
 DEVICE_SOLVERS = ("warp-cg", "fused-cg")  # the solvers whose step stays on the Warp device (capturable)
 
@@ -98,7 +99,10 @@ class ImplicitEuler:
             (the polynomial through the last two or three steps' solutions, extrapolated one
             step), or "auto" (default: quadratic in float64, linear in float32, whose rounding
             the quadratic amplifies; the fewest CG iterations of the four on the trunks,
-            BENCHMARKS.md). The solution is the same to the solve's tolerance.
+            BENCHMARKS.md), or "projection" (the combination of the last `guess_history`
+            solutions nearest the new one in the step matrix's norm: warpsoft.guess). The
+            solution is the same to the solve's tolerance.
+        guess_history: the solutions "projection" keeps (1 to 16).
         preconditioner_options: further keyword arguments of the preconditioner's class
             (warpsoft.preconditioner; e.g. {"tile": (128, 64, 32), "block_dim": 256} for
             RotatedRestInverse's gemm product, {"packed_block": 64} for its packed one). With
@@ -108,7 +112,8 @@ class ImplicitEuler:
     def __init__(self, model, *, newton_iterations=1, linear_solver="auto", tol=None, max_iterations=20000,
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
                  dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2, cg_matvec="rows",
-                 cg_block_dim=256, coarse_modes=64, preconditioner_options=None, initial_guess="auto"):
+                 cg_block_dim=256, coarse_modes=64, preconditioner_options=None, initial_guess="auto",
+                 guess_history=8):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -119,8 +124,9 @@ class ImplicitEuler:
             raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
         if initial_guess == "auto":
             initial_guess = "quadratic" if model.dtype == "float64" else "linear"
-        if initial_guess not in INITIAL_GUESSES:
-            raise ModelError(f"initial_guess must be 'auto' or one of {tuple(INITIAL_GUESSES)}; got {initial_guess!r}")
+        if initial_guess not in INITIAL_GUESSES and initial_guess != PROJECTION:
+            raise ModelError(f"initial_guess must be 'auto', {PROJECTION!r} or one of {tuple(INITIAL_GUESSES)}; "
+                             f"got {initial_guess!r}")
         if int(newton_iterations) < 1:
             raise ModelError(f"newton_iterations must be >= 1; got {newton_iterations}")
         self.model = model
@@ -141,6 +147,11 @@ class ImplicitEuler:
         self.step_counter = wp.zeros(2, dtype=wp.int32, device=dev)
         self.initial_guess = initial_guess
         self.dv_1, self.dv_2 = z(), z()  # the solutions of the two steps before the last (initial_guess)
+        self.guess = None
+        if initial_guess == PROJECTION and linear_solver not in GUESSLESS_SOLVERS:
+            from .guess import ProjectionGuess
+
+            self.guess = ProjectionGuess(self, history=guess_history, block_dim=cg_block_dim)
         # iterations and unconverged solves of device-side solves (read only when asked)
         self.device_counts = wp.zeros(2, dtype=wp.int64, device=dev)
         self.preconditioner_name = preconditioner
@@ -451,7 +462,8 @@ class ImplicitEuler:
         self.prepare(h)
         wp.copy(self.v_k, state_in.v)
         wp.copy(self.y, state_in.q)
-        if self.initial_guess != "previous" and self.linear_solver not in GUESSLESS_SOLVERS:
+        if self.initial_guess in INITIAL_GUESSES and self.initial_guess != "previous" \
+                and self.linear_solver not in GUESSLESS_SOLVERS:
             wp.launch(k["extrapolate_guess"], m.num_nodes, device=dev,
                       inputs=[self.dv, self.dv_1, self.dv_2, INITIAL_GUESSES[self.initial_guess], self.step_counter])
         its = 0
@@ -459,10 +471,14 @@ class ImplicitEuler:
             if feedback is not None:
                 feedback.update_tensions(state_in.q, self.v_k, h, control.tensions)
             self.assemble(state_in.q, self.v_k, self.y, control.tensions, h, first=(it == 0))
+            if it == 0 and self.guess is not None:
+                self.guess.project(m.A, self.rhs, self.dv)
             if implicit_fb:
                 its += feedback.implicit_solve(self, h, device_side=device_side)
             else:
                 its += self.solve(device_side=device_side)
+            if it == 0 and self.guess is not None:
+                self.guess.record(self.dv)
             wp.launch(k["update_state"], m.num_nodes, device=dev,
                       inputs=[self.v_k, self.dv, state_in.q, m.fixed, m.scalar(h), state_out.v, state_out.q])
             if it + 1 < self.newton_iterations:
