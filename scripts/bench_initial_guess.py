@@ -1,11 +1,15 @@
 """CG iterations per step for each initial guess of the iterative solve (ImplicitEuler
-initial_guess): the generated trunks from their static equilibrium under 0.05 N per cable,
-fused-cg (the CUDA default's algorithm, here on the CPU) with the packed rotated rest inverse,
-relative tolerance 1e-6; 3 steps to fill the guess's history, then the mean over 20 steps.
-Iteration counts, not times: they hold on any device up to the order of floating-point sums.
+initial_guess): the generated trunks from their static equilibrium, fused-cg (the CUDA
+default's algorithm, here on the CPU) with the packed rotated rest inverse, relative tolerance
+1e-6; 3 steps to fill the guess's history, then the mean over 20 steps. Iteration counts, not
+times: they hold on any device up to the order of floating-point sums.
+
+Scenarios (the cable tensions u(t) [N]): "constant", 0.05 N per cable from t = 0 (bench_gpu's
+single-robot case); "sine", cable 0 at 0.1 (1 + sin(2 pi 2 t)); "jumps", every cable drawn
+anew in [0, 0.2] every 5 steps (a motion the history predicts badly).
 
     python scripts/bench_initial_guess.py [--sizes 700 1550] [--dtypes float64 float32]
-        [--equilibrium-cache .gpu/eq]
+        [--scenarios constant sine jumps] [--equilibrium-cache .gpu/eq]
 """
 from __future__ import annotations
 
@@ -20,16 +24,28 @@ from bench_gpu import equilibrium_positions, robot_for
 GUESSES = ("zero", "previous", "linear", "quadratic", "projection")
 
 
-def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6):
-    u = np.full(robot.num_cables, 0.05)
+def tensions(scenario, num_cables, step, dt=0.01):
+    """The cable tensions [N] of `scenario` at step `step` (see the module docstring)."""
+    if scenario == "constant":
+        return np.full(num_cables, 0.05)
+    if scenario == "sine":
+        u = np.zeros(num_cables)
+        u[0] = 0.1 * (1.0 + np.sin(2.0 * np.pi * 2.0 * step * dt))
+        return u
+    if scenario == "jumps":
+        return np.random.default_rng(step // 5).uniform(0.0, 0.2, num_cables)
+    raise ValueError(f"unknown scenario {scenario!r}")
+
+
+def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6, scenario="constant"):
     sim = ws.Simulator(robot, dt=0.01, dtype=dtype, linear_solver="fused-cg", tol=tol,
                        preconditioner="rotated-rest-inverse", preconditioner_product="packed",
                        initial_guess=guess, initial_positions=q_eq)
-    for _ in range(warmup):
-        sim.step(u)
+    for k in range(warmup):
+        sim.step(tensions(scenario, robot.num_cables, k))
     i0 = sim.solver.total_iterations
-    for _ in range(steps):
-        sim.step(u)
+    for k in range(warmup, warmup + steps):
+        sim.step(tensions(scenario, robot.num_cables, k))
     return (sim.solver.total_iterations - i0) / steps
 
 
@@ -38,16 +54,20 @@ def main(argv=None):
     ap.add_argument("--sizes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
     ap.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--scenarios", nargs="*", default=["constant"], choices=["constant", "sine", "jumps"])
+    ap.add_argument("--guesses", nargs="*", default=list(GUESSES), choices=list(GUESSES))
     ap.add_argument("--equilibrium-cache", default=None)
     a = ap.parse_args(argv)
-    print("| trunk | nodes | dtype | " + " | ".join(GUESSES) + " |")
-    print("| --- | --- | --- | " + " | ".join("---" for _ in GUESSES) + " |")
+    print("| trunk | nodes | scenario | dtype | " + " | ".join(a.guesses) + " |")
+    print("| --- | --- | --- | --- | " + " | ".join("---" for _ in a.guesses) + " |")
     for key in a.sizes:
         robot = robot_for(key)
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
-        for dtype in a.dtypes:
-            its = [iterations_per_step(robot, q_eq, dtype, g, a.steps) for g in GUESSES]
-            print(f"| ~{key} | {robot.num_nodes} | {dtype} | " + " | ".join(f"{x:.1f}" for x in its) + " |", flush=True)
+        for scenario in a.scenarios:
+            for dtype in a.dtypes:
+                its = [iterations_per_step(robot, q_eq, dtype, g, a.steps, scenario=scenario) for g in a.guesses]
+                print(f"| ~{key} | {robot.num_nodes} | {scenario} | {dtype} | " + " | ".join(f"{x:.1f}" for x in its)
+                      + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -60,8 +60,8 @@ def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations
     assert its["quadratic"] <= its["linear"] < its["zero"] and its["previous"] <= its["zero"], its
     with pytest.raises(ws.ModelError, match="initial_guess must be 'auto', 'projection' or one of"):
         ws.Simulator(beam(), dt=0.01, initial_guess="cubic")
-    assert ws.Simulator(beam(), dt=0.01).solver.initial_guess == "quadratic"
-    assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "linear"
+    assert ws.Simulator(beam(), dt=0.01).solver.initial_guess == "projection"
+    assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "projection"
 
 
 def _assembled(device, dtype="float64", robots=1):
@@ -148,16 +148,17 @@ def test_projection_is_per_robot_in_a_batch(device):
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_projection_reaches_the_same_solution_in_fewer_iterations(device, dtype):
     """The beam under a cable ramp: the projected guess gives the positions of the quadratic
-    (float32: linear) one to the tolerance's scale, in fewer CG iterations; it runs captured too."""
+    (float32: linear) one to the tolerance's scale, in fewer CG iterations."""
     tol = 1e-8 if dtype == "float64" else 1e-5
     runs, its = {}, {}
-    for guess in ("auto", "projection"):
+    poly = "quadratic" if dtype == "float64" else "linear"
+    for guess in (poly, "projection"):
         sim = ws.Simulator(beam(), dt=0.01, device=device, dtype=dtype, linear_solver="fused-cg", tol=tol,
                            initial_guess=guess)
         tr = sim.run(0.3, tensions=lambda t, state: [min(t, 0.2)])
         runs[guess], its[guess] = tr.positions, sim.solver.total_iterations
-    d = np.abs(runs["auto"][-1] - runs["auto"][0]).max()
-    assert np.abs(runs["projection"] - runs["auto"]).max() <= (1e-6 if dtype == "float64" else 1e-3) * d
-    assert its["projection"] < its["auto"], its
+    d = np.abs(runs[poly][-1] - runs[poly][0]).max()
+    assert np.abs(runs["projection"] - runs[poly]).max() <= (1e-6 if dtype == "float64" else 1e-3) * d
+    assert its["projection"] < its[poly], its
     with pytest.raises(ws.ModelError, match="guess_history must be between 1 and 16"):
         ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg", initial_guess="projection", guess_history=0)

@@ -97,11 +97,12 @@ class ImplicitEuler:
         initial_guess: where each step's iterative solve starts (the direct and lagged-LU solves
             take none): "zero", "previous" (the last step's solution), "linear" or "quadratic"
             (the polynomial through the last two or three steps' solutions, extrapolated one
-            step), or "auto" (default: quadratic in float64, linear in float32, whose rounding
-            the quadratic amplifies; the fewest CG iterations of the four on the trunks,
-            BENCHMARKS.md), or "projection" (the combination of the last `guess_history`
-            solutions nearest the new one in the step matrix's norm: warpsoft.guess). The
-            solution is the same to the solve's tolerance.
+            step), "projection" (the combination of the last `guess_history` solutions nearest
+            the new one in the step matrix's norm: warpsoft.guess), or "auto" (default:
+            projection; on the trunks about half the CG iterations of the quadratic in float64
+            under smooth pulls, 10-15 % fewer under jumps, and in float32 fewer than the linear
+            but under a constant pull, within 2 %: BENCHMARKS.md). The solution is the same to
+            the solve's tolerance.
         guess_history: the solutions "projection" keeps (1 to 16).
         preconditioner_options: further keyword arguments of the preconditioner's class
             (warpsoft.preconditioner; e.g. {"tile": (128, 64, 32), "block_dim": 256} for
@@ -123,7 +124,7 @@ class ImplicitEuler:
         if linear_solver.startswith("scipy") and not model.device.is_cpu:
             raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
         if initial_guess == "auto":
-            initial_guess = "quadratic" if model.dtype == "float64" else "linear"
+            initial_guess = PROJECTION
         if initial_guess not in INITIAL_GUESSES and initial_guess != PROJECTION:
             raise ModelError(f"initial_guess must be 'auto', {PROJECTION!r} or one of {tuple(INITIAL_GUESSES)}; "
                              f"got {initial_guess!r}")
