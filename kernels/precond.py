@@ -122,6 +122,23 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
 
 
 @functools.lru_cache(maxsize=None)
+def _group_add_func(scalar, RB):
+    """add_to_group(out, acc, g, num_robots, n, i): out[b n + i] += acc[q] for the robots
+    b = g RB + q of group g (DOF i < n only), the packed products' scatter."""
+    vecRB = wp.types.vector(RB, scalar)
+
+    @wp.func
+    def add_to_group(out: wp.array(dtype=scalar), acc: vecRB, g: int, num_robots: int, n: int, i: int):
+        if i < n:
+            for q in range(RB):
+                b = g * RB + q
+                if b < num_robots:
+                    wp.atomic_add(out, b * n + i, acc[q])
+
+    return add_to_group
+
+
+@functools.lru_cache(maxsize=None)
 def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block, stage_x=False, blocks_per_group=1):
     """out += P x for a symmetric P stored as its upper-triangle blocks (block x block, zero past
     the last row), half the bytes of the full matrix. One thread block of `block` threads per
@@ -148,14 +165,7 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block, stage_x=F
     vecRB = wp.types.vector(RB, scalar)
     robot_step = robot_step_func(scalar)
 
-    @wp.func
-    def add_to_group(out: wp.array(dtype=scalar), acc: vecRB, g: int, num_robots: int, n: int, i: int):
-        # out[b n + i] += acc[q] for the robots b = g RB + q of group g (DOF i < n only)
-        if i < n:
-            for q in range(RB):
-                b = g * RB + q
-                if b < num_robots:
-                    wp.atomic_add(out, b * n + i, acc[q])
+    add_to_group = _group_add_func(scalar, RB)
 
     @wp.kernel(module="unique")
     def packed_symmetric_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
@@ -190,13 +200,7 @@ def _packed_staged_kernel(scalar, pscalar, RB, T):
     vecRB = wp.types.vector(RB, scalar)
     robot_step = robot_step_func(scalar)
 
-    @wp.func
-    def add_to_group(out: wp.array(dtype=scalar), acc: vecRB, g: int, num_robots: int, n: int, i: int):
-        if i < n:
-            for q in range(RB):
-                b = g * RB + q
-                if b < num_robots:
-                    wp.atomic_add(out, b * n + i, acc[q])
+    add_to_group = _group_add_func(scalar, RB)
 
     @wp.kernel(module="unique", module_options={"max_unroll": T * RB})
     def packed_staged_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
@@ -238,13 +242,7 @@ def _packed_grouped_kernel(scalar, pscalar, RB, T, W):
     robot_step = robot_step_func(scalar)
     WT = W * T
 
-    @wp.func
-    def add_to_group(out: wp.array(dtype=scalar), acc: vecRB, g: int, num_robots: int, n: int, i: int):
-        if i < n:
-            for q in range(RB):
-                b = g * RB + q
-                if b < num_robots:
-                    wp.atomic_add(out, b * n + i, acc[q])
+    add_to_group = _group_add_func(scalar, RB)
 
     @wp.kernel(module="unique", module_options={"max_unroll": T * RB})
     def packed_grouped_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
