@@ -61,7 +61,7 @@ def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations
     with pytest.raises(ws.ModelError, match="initial_guess must be 'auto', 'projection' or one of"):
         ws.Simulator(beam(), dt=0.01, initial_guess="cubic")
     assert ws.Simulator(beam(), dt=0.01).solver.initial_guess == "projection"
-    assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "projection"
+    assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "linear"
 
 
 def _assembled(device, dtype="float64", robots=1):

@@ -99,10 +99,10 @@ class ImplicitEuler:
             (the polynomial through the last two or three steps' solutions, extrapolated one
             step), "projection" (the combination of the last `guess_history` solutions nearest
             the new one in the step matrix's norm: warpsoft.guess), or "auto" (default:
-            projection; on the trunks about half the CG iterations of the quadratic in float64
-            under smooth pulls, 10-15 % fewer under jumps, and in float32 fewer than the linear
-            but under a constant pull, within 2 %: BENCHMARKS.md). The solution is the same to
-            the solve's tolerance.
+            projection in float64, about half the CG iterations of the quadratic on the trunks
+            under smooth pulls and 10-15 % fewer under jumps; linear in float32, where the
+            projection saves 10-15 % under changing pulls but costs 1-4 % more under constant
+            ones: BENCHMARKS.md). The solution is the same to the solve's tolerance.
         guess_history: the solutions "projection" keeps (1 to 16).
         preconditioner_options: further keyword arguments of the preconditioner's class
             (warpsoft.preconditioner; e.g. {"tile": (128, 64, 32), "block_dim": 256} for
@@ -124,7 +124,7 @@ class ImplicitEuler:
         if linear_solver.startswith("scipy") and not model.device.is_cpu:
             raise ModelError(f"linear_solver={linear_solver!r} needs the cpu device; use 'warp-cg' on {model.device}")
         if initial_guess == "auto":
-            initial_guess = PROJECTION
+            initial_guess = PROJECTION if model.dtype == "float64" else "linear"
         if initial_guess not in INITIAL_GUESSES and initial_guess != PROJECTION:
             raise ModelError(f"initial_guess must be 'auto', {PROJECTION!r} or one of {tuple(INITIAL_GUESSES)}; "
                              f"got {initial_guess!r}")
