@@ -100,8 +100,8 @@ class ImplicitEuler:
             step), "projection" (the combination of the last `guess_history` solutions nearest
             the new one in the step matrix's norm: warpsoft.guess), or "auto" (default:
             projection in float64, about half the CG iterations of the quadratic on the trunks
-            under smooth pulls and 10-15 % fewer under jumps; linear in float32, where the
-            projection saves 10-15 % under changing pulls but costs 1-4 % more under constant
+            under smooth pulls and about 12 % fewer under jumps; linear in float32, where the
+            projection saves 11-14 % under changing pulls but costs 1-4 % more under constant
             ones: BENCHMARKS.md). The solution is the same to the solve's tolerance.
         guess_history: the solutions "projection" keeps (1 to 16).
         preconditioner_options: further keyword arguments of the preconditioner's class
