@@ -73,6 +73,51 @@ def robot_step_func(scalar):
 
 
 @functools.lru_cache(maxsize=None)
+def group_robot_step_func(scalar, robots_per_group):
+    """group_robot_step(g, S, F, tol_sq, B): robot_step for the robots of group g (robots
+    g RB .. g RB + RB - 1 that exist), taken by one thread of a dense product's kernel."""
+    RB = int(robots_per_group)
+    robot_step = robot_step_func(scalar)
+
+    @wp.func
+    def group_robot_step(g: int, S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), tol_sq: scalar, B: int):
+        for q in range(RB):
+            if g * RB + q < B:
+                robot_step(g * RB + q, S, F, tol_sq, B)
+
+    return group_robot_step
+
+
+@wp.func
+def thread_item(item_robot: wp.array(dtype=wp.int32), blk: int, lane: int, num_items: int):
+    """(the thread's item p (node or nonzero) in launch dims (blocks, block_dim), its robot b (the
+    last item's past the end), whether the thread block's items all lie in one robot)."""
+    bd = wp.block_dim()
+    p = blk * bd + lane
+    last = num_items - 1
+    uniform = item_robot[wp.min(blk * bd, last)] == item_robot[wp.min(blk * bd + bd - 1, last)]
+    return p, item_robot[wp.min(p, last)], uniform
+
+
+@functools.lru_cache(maxsize=None)
+def robot_add_func(scalar):
+    """robot_add(S, b, col, uniform, v, lane): S[b, col] += v over the threads of a block, one
+    atomic per block when the block lies in one robot (uniform, from thread_item), one per thread
+    otherwise; every thread of the block must call it (v = 0 where it has nothing to add)."""
+
+    @wp.func
+    def robot_add(S: wp.array2d(dtype=scalar), b: int, col: int, uniform: bool, v: scalar, lane: int):
+        if uniform:
+            t = wp.tile_sum(wp.tile(v))
+            if lane == 0:
+                wp.atomic_add(S, b, col, t[0])
+        else:
+            wp.atomic_add(S, b, col, v)
+
+    return robot_add
+
+
+@functools.lru_cache(maxsize=None)
 def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=False):
     """The fused CG kernels for state type `scalar`, the preconditioner input `layout`,
     (LAYOUT_INTERLEAVED) `robots_per_group` robots interleaved per group, the `matvec` form and
@@ -83,25 +128,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
     RB = int(robots_per_group)
     robot_step = robot_step_func(scalar)
 
-    @wp.func
-    def robot_add(S: wp.array2d(dtype=scalar), b: int, col: int, uniform: bool, v: scalar, lane: int):
-        # S[b, col] += v over the threads of a block: one atomic per block when the block lies in one robot
-        if uniform:
-            t = wp.tile_sum(wp.tile(v))
-            if lane == 0:
-                wp.atomic_add(S, b, col, t[0])
-        else:
-            wp.atomic_add(S, b, col, v)
-
-    @wp.func
-    def thread_item(item_robot: wp.array(dtype=wp.int32), blk: int, lane: int, num_items: int):
-        # (the thread's item p (node or nonzero), its robot b (the last item's past the end), whether
-        # the thread block's items all lie in one robot)
-        bd = wp.block_dim()
-        p = blk * bd + lane
-        last = num_items - 1
-        uniform = item_robot[wp.min(blk * bd, last)] == item_robot[wp.min(blk * bd + bd - 1, last)]
-        return p, item_robot[wp.min(p, last)], uniform
+    robot_add = robot_add_func(scalar)
 
     @wp.func
     def precond_at(i: int, PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33),

@@ -25,6 +25,7 @@ import functools
 
 import warp as wp
 
+from kernels.cg import robot_add_func, thread_item
 from kernels.fem import fem_kernels
 
 
@@ -36,6 +37,7 @@ def projection_kernels(scalar, history):
     vec3 = fk["vec3"]
     vecK3 = wp.types.vector(3 * K, wp.float64)  # the K vectors (A D)_i of one node, flattened, in float64
     NS = K * (K + 1) // 2 + K  # sums per robot: the upper triangle of D^T A D, then D^T b
+    sum_add = robot_add_func(wp.float64)  # per block first where the block lies in one robot
 
     @wp.func
     def sum_index(c: int, d: int):
@@ -61,15 +63,12 @@ def projection_kernels(scalar, history):
                         node_robot: wp.array(dtype=wp.int32), step: wp.array(dtype=wp.int32), num_nodes: int,
                         sums: wp.array2d(dtype=wp.float64)):
         # one thread per node p: (A d_c)_p for the valid columns c, then the node's share of
-        # d_c . A d_e (c <= e) and d_c . b, summed over the thread block (one atomic per sum)
-        # when the block lies in one robot, else per thread. All in float64 whatever the state's
-        # type: A d of smooth d cancels, and float32 products would cost the small system its digits
+        # d_c . A d_e (c <= e) and d_c . b, summed over the thread block (one atomic per sum) when
+        # the block lies in one robot, else per thread (kernels/cg.py robot_add). All in float64
+        # whatever the state's type: A d of smooth d cancels, and float32 products would cost the
+        # small system its digits
         blk, lane = wp.tid()
-        bd = wp.block_dim()
-        p = blk * bd + lane
-        last = num_nodes - 1
-        r = node_robot[wp.min(p, last)]
-        uniform = node_robot[wp.min(blk * bd, last)] == node_robot[wp.min(blk * bd + bd - 1, last)]
+        p, r, uniform = thread_item(node_robot, blk, lane, num_nodes)
         valid = wp.min(step[1], K)
         ad = vecK3()
         if p < num_nodes:
@@ -88,23 +87,11 @@ def projection_kernels(scalar, history):
                 dc = wp.vec3d(D[c, p])
             for e in range(c, K):
                 s = dc[0] * ad[3 * e + 0] + dc[1] * ad[3 * e + 1] + dc[2] * ad[3 * e + 2]
-                q = sum_index(c, e)
-                if uniform:
-                    t = wp.tile_sum(wp.tile(s))
-                    if lane == 0:
-                        wp.atomic_add(sums, r, q, t[0])
-                elif p < num_nodes:
-                    wp.atomic_add(sums, r, q, s)
+                sum_add(sums, r, sum_index(c, e), uniform, s, lane)
             sb = wp.float64(0.0)
             if p < num_nodes:
                 sb = wp.dot(dc, wp.vec3d(b[p]))
-            q = K * (K + 1) // 2 + c
-            if uniform:
-                t = wp.tile_sum(wp.tile(sb))
-                if lane == 0:
-                    wp.atomic_add(sums, r, q, t[0])
-            elif p < num_nodes:
-                wp.atomic_add(sums, r, q, sb)
+            sum_add(sums, r, K * (K + 1) // 2 + c, uniform, sb, lane)
 
     @wp.kernel(module="unique")
     def projection_solve(sums: wp.array2d(dtype=wp.float64), step: wp.array(dtype=wp.int32), drop: wp.float64,

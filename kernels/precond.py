@@ -18,7 +18,7 @@ from typing import Any
 
 import warp as wp
 
-from kernels.cg import robot_step_func
+from kernels.cg import group_robot_step_func, robot_step_func
 from kernels.fem import fem_kernels
 
 
@@ -163,7 +163,7 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block, stage_x=F
         return _packed_staged_kernel(scalar, pscalar, int(robots_per_thread), T)
     RB = int(robots_per_thread)
     vecRB = wp.types.vector(RB, scalar)
-    robot_step = robot_step_func(scalar)
+    group_robot_step = group_robot_step_func(scalar, RB)
 
     add_to_group = _group_add_func(scalar, RB)
 
@@ -175,9 +175,7 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block, stage_x=F
                                cg_step: int):
         k, g, c = wp.tid()
         if cg_step != 0 and k == 0 and c == 0:  # the fused CG's robot_step, as in dense_apply
-            for q in range(RB):
-                if g * RB + q < num_robots:
-                    robot_step(g * RB + q, cg_S, cg_F, cg_tol_sq, num_robots)
+            group_robot_step(g, cg_S, cg_F, cg_tol_sq, num_robots)
         a = wp.tile_load(Pb, shape=(T, T), offset=(k * T, 0), storage="shared")
         I = block_row[k]
         J = block_col[k]
@@ -198,7 +196,7 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block, stage_x=F
 def _packed_staged_kernel(scalar, pscalar, RB, T):
     """packed_symmetric_kernel's stage_x form (see there)."""
     vecRB = wp.types.vector(RB, scalar)
-    robot_step = robot_step_func(scalar)
+    group_robot_step = group_robot_step_func(scalar, RB)
 
     add_to_group = _group_add_func(scalar, RB)
 
@@ -210,9 +208,7 @@ def _packed_staged_kernel(scalar, pscalar, RB, T):
                             cg_step: int):
         k, g, c = wp.tid()
         if cg_step != 0 and k == 0 and c == 0:
-            for q in range(RB):
-                if g * RB + q < num_robots:
-                    robot_step(g * RB + q, cg_S, cg_F, cg_tol_sq, num_robots)
+            group_robot_step(g, cg_S, cg_F, cg_tol_sq, num_robots)
         I = block_row[k]
         J = block_col[k]
         a = wp.tile_load(Pb, shape=(T, T), offset=(k * T, 0), storage="shared")
@@ -239,7 +235,7 @@ def _packed_staged_kernel(scalar, pscalar, RB, T):
 def _packed_grouped_kernel(scalar, pscalar, RB, T, W):
     """packed_symmetric_kernel's blocks_per_group form (see there)."""
     vecRB = wp.types.vector(RB, scalar)
-    robot_step = robot_step_func(scalar)
+    group_robot_step = group_robot_step_func(scalar, RB)
     WT = W * T
 
     add_to_group = _group_add_func(scalar, RB)
@@ -252,9 +248,7 @@ def _packed_grouped_kernel(scalar, pscalar, RB, T, W):
                              cg_step: int):
         kk, g, t = wp.tid()
         if cg_step != 0 and kk == 0 and t == 0:
-            for q in range(RB):
-                if g * RB + q < num_robots:
-                    robot_step(g * RB + q, cg_S, cg_F, cg_tol_sq, num_robots)
+            group_robot_step(g, cg_S, cg_F, cg_tol_sq, num_robots)
         a = wp.tile_load(Pb, shape=(WT, T), offset=(kk * WT, 0), storage="shared")
         w = t // T
         c = t - w * T

@@ -64,13 +64,11 @@ class FusedCG:
         dev, N = m.device, m.num_nodes
         self.block_dim = 1 if dev.is_cpu else int(block_dim)
         self.blocks = -(-N // self.block_dim)
-        offs = m.batch_dof_offsets
-        node_offsets = np.array([0, N]) if offs is None else np.asarray(offs) // 3
+        node_offsets, robot = m.robot_nodes()
         self.num_robots = len(node_offsets) - 1
-        robot = np.repeat(np.arange(self.num_robots), np.diff(node_offsets))
-        self.node_robot = wp.array(robot.astype(np.int32), dtype=wp.int32, device=dev)
+        self.node_robot = wp.array(robot, dtype=wp.int32, device=dev)
         if matvec == MATVEC_BLOCKS:  # the robot of each nonzero block (its row's)
-            self.nonzero_robot = wp.array(robot[m.block_row.numpy()].astype(np.int32), dtype=wp.int32, device=dev)
+            self.nonzero_robot = wp.array(robot[m.block_row.numpy()], dtype=wp.int32, device=dev)
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         io = self.P.fused_buffers()  # the product's input and output, in the preconditioner's layout
         layout = self.P.fused_layout

@@ -46,10 +46,8 @@ class ProjectionGuess:
         dev, N = m.device, m.num_nodes
         self.step_counter = solver.step_counter
         self.kernels = projection_kernels(m.scalar, self.history)
-        offs = m.batch_dof_offsets
-        node_offsets = np.array([0, N]) if offs is None else np.asarray(offs) // 3
+        node_offsets, robot = m.robot_nodes()
         B = len(node_offsets) - 1
-        robot = np.repeat(np.arange(B), np.diff(node_offsets)).astype(np.int32)
         self.node_robot = wp.array(robot, dtype=wp.int32, device=dev)
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         self.D = wp.zeros((self.history, N), dtype=m.vec3, device=dev)

@@ -147,6 +147,15 @@ class Model:
         self.seg_b = wp.array(cat(sb, (0,)).astype(np.int32), dtype=wp.int32, device=dev)
         self.seg_cable = wp.array(cat(sc, (0,)).astype(np.int32), dtype=wp.int32, device=dev)
 
+    def robot_nodes(self):
+        """(node_offsets, node_robot): the first node of each robot of a batch and one past the
+        last (numpy, B + 1 entries; [0, N] for one robot), and each node's robot (numpy int32)."""
+        N = self.num_nodes
+        offs = self.batch_dof_offsets
+        node_offsets = np.array([0, N]) if offs is None else np.asarray(offs) // 3
+        node_robot = np.repeat(np.arange(len(node_offsets) - 1), np.diff(node_offsets)).astype(np.int32)
+        return node_offsets, node_robot
+
     def _new_matrix(self, rows, cols):
         dev = self.device
         zeros = wp.zeros(len(rows), dtype=self.mat33, device=dev)
