@@ -1,4 +1,4 @@
-"""Where the time of a fused-CG iteration goes, for one robot (run it through the device tool).
+"""Where the time of a fused-CG iteration goes, for one robot or a batch (run it through the device tool).
 
 The step of one 1577-node trunk is latency-bound on a GPU (BENCHMARKS.md): its CG iteration
 costs several times the bytes it moves. This script times each launch of an iteration alone,
@@ -17,7 +17,14 @@ that latency:
 It also times the whole captured step (median of `--steps`) and reports the part of it outside
 the CG iterations (assembly, rotations, right-hand side, initial guess, loop tests).
 
+With `--batch B` the same is done for B copies of the trunk as one block-diagonal system
+(warpsoft.batch, tensions uniform in [0, 0.1] N per cable) with the batch's dense product
+(`--batch-product`, "gemm" by default: the tiled matrix-matrix product over the robots), so
+that the batch's iteration is split into its vector kernels, its dense product and its sparse
+matrix product (the packed variants are one robot's and are skipped).
+
     python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache .gpu/eq
+    python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache .gpu/eq --size 700 --batch 1024
 """
 from __future__ import annotations
 
@@ -29,6 +36,7 @@ import numpy as np
 import warp as wp
 
 import warpsoft as ws
+from warpsoft.batch import batch
 from warpsoft.fused_cg import FusedCG
 from warpsoft.preconditioner import RotatedRestInverse
 
@@ -93,21 +101,36 @@ def main(argv=None):
                     help="packed products timed, as block:x with x global, shared (x staged) or wN (N blocks "
                          "per thread block)")
     ap.add_argument("--equilibrium-cache", default=None)
+    ap.add_argument("--batch", type=int, default=1, help="robots in the batch (1: one robot, packed product)")
+    ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv"],
+                    help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
+    ap.add_argument("--initial-guess", default="auto")
     a = ap.parse_args(argv)
     dev = wp.get_device(a.device)
     robot = robot_for(a.size)
     q_eq = equilibrium_positions(robot, a.size, a.equilibrium_cache)
     u = np.full(robot.num_cables, 0.05)
+    opts = dict(preconditioner_product="packed")
+    if a.batch > 1:
+        robot, layout = batch([robot] * a.batch)
+        q_eq = layout.join([q_eq] * a.batch)
+        u = np.random.default_rng(a.batch).uniform(0.0, 0.1, robot.num_cables)
+        opts = dict(preconditioner_product=a.batch_product,
+                    preconditioner_storage=a.dtype if a.batch_product == "gemm" else "float32")
+        a.packed = []
     sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, linear_solver="fused-cg",
-                       preconditioner="rotated-rest-inverse", preconditioner_product="packed", initial_positions=q_eq)
+                       preconditioner="rotated-rest-inverse", initial_positions=q_eq, initial_guess=a.initial_guess,
+                       **opts)
     for _ in range(3):
         sim.step(u)
     sec, its, _ = time_steps(sim, u, a.steps)
     step_us = 1e6 * sec
     s, m = sim.solver, sim.model
     x = wp.zeros(m.num_nodes, dtype=m.vec3, device=dev)  # scratch: the timed launches write it
-    print(f"# {time.strftime('%Y-%m-%d')}, {dev.name} ({a.device}), warp {wp.__version__}, ~{a.size} trunk "
-          f"({m.num_nodes} nodes, {m.nnzb} nonzero blocks), {a.dtype}, {a.reps} launches per graph")
+    what = f"~{a.size} trunk" if a.batch == 1 else f"{a.batch} x ~{a.size} trunks, {s.preconditioner.product} product"
+    print(f"# {time.strftime('%Y-%m-%d')}, {dev.name} ({a.device}), warp {wp.__version__}, {what} "
+          f"({m.num_nodes} nodes, {m.nnzb} nonzero blocks), {a.dtype}, {a.reps} launches per graph, "
+          f"initial guess {s.initial_guess}")
     print(f"# captured step: {step_us:.1f} us, {its:.1f} CG iterations per step")
     print("| launch | variant | us per launch |")
     print("| --- | --- | --- |")
@@ -121,10 +144,10 @@ def main(argv=None):
                                                   dev, a.reps))
     P0 = s.preconditioner
     flat = P0.P.flatten()
-    if flat.dtype == wp.float32 and flat.size % 4 == 0:
+    if a.batch == 1 and flat.dtype == wp.float32 and flat.size % 4 == 0:
         v4 = flat.reshape((flat.size // 4, 4)).view(wp.vec4)
         us = per_launch_us(lambda: wp.launch(stream_read, v4.size, inputs=[v4, sink], device=dev), dev, a.reps)
-        row("stream read of the packed inverse", f"{flat.size * 4 / 1e6:.1f} MB, {flat.size * 4 / us / 1e3:.0f} GB/s",
+        row("stream read of the stored inverse", f"{flat.size * 4 / 1e6:.1f} MB, {flat.size * 4 / us / 1e3:.0f} GB/s",
             us)
     cg = s._fused
     base = {}
@@ -136,6 +159,8 @@ def main(argv=None):
             row(f"cg_matvec ({mv})", f"{bd} threads per block", per_launch_us(f._matvec, dev, a.reps))
             row(f"iteration ({mv} matvec)", f"{bd} threads per block", per_launch_us(lambda: f.iteration(x), dev, a.reps))
     it_us = per_launch_us(lambda: cg.iteration(x), dev, a.reps)
+    if a.batch > 1:
+        row(f"dense product ({P0.product})", "the solver's", per_launch_us(cg._precondition, dev, a.reps))
     row("iteration (the solver's own)", f"{cg.matvec}, {cg.block_dim} threads per block", it_us)
     row("outside the CG iterations", "step - iterations x iteration", step_us - its * it_us)
     for spec in a.packed:
