@@ -163,6 +163,13 @@ def main(argv=None):
         row(f"dense product ({P0.product})", "the solver's", per_launch_us(cg._precondition, dev, a.reps))
     row("iteration (the solver's own)", f"{cg.matvec}, {cg.block_dim} threads per block", it_us)
     row("outside the CG iterations", "step - iterations x iteration", step_us - its * it_us)
+    # the step's parts outside the CG, last: they overwrite the solver's matrix and guess history
+    st, few = sim.state, max(1, a.reps // 10)
+    row("assembly", "forces, blocks, cables, rhs, rotations", per_launch_us(
+        lambda: s.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=False), dev, few))
+    if s.guess is not None:
+        row("projection guess", "project + record", per_launch_us(
+            lambda: (s.guess.project(m.A, s.rhs, s.dv), s.guess.record(s.dv)), dev, few))
     for spec in a.packed:
         T, where = spec.split(":")
         W = int(where[1:]) if where.startswith("w") else 1
