@@ -271,35 +271,56 @@ def _packed_grouped_kernel(scalar, pscalar, RB, T, W):
 
 
 @functools.lru_cache(maxsize=None)
-def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default"):
+def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default", split_k=1):
     """C = A B for dense row-major A (M x K) and B (K x N) of type `scalar`, one thread block per
     (tile_m x tile_n) tile of C, launched with wp.launch_tiled over (ceil(M/tile_m),
-    ceil(N/tile_n)). Tiles that stick out of the arrays load zeros and store nothing, so no
-    size need be a multiple of a tile. The batched preconditioner product P [x_1 ... x_B]: one
-    load of a tile of P serves tile_n robots from shared memory.
+    ceil(N/tile_n)), or (ceil(M/tile_m), ceil(N/tile_n), split_k) when split_k > 1. Tiles that
+    stick out of the arrays load zeros and store nothing, so no size need be a multiple of a
+    tile. The batched preconditioner product P [x_1 ... x_B]: one load of a tile of P serves
+    tile_n robots from shared memory.
 
+    split_k: the inner dimension's k tiles are split in `split_k` contiguous ranges, one thread
+        block each, whose partial tiles are added into C by tile atomics (C must be zeroed
+        before the launch). For products whose grid of C tiles alone is too small to keep every
+        multiprocessor busy (a 1024 x 2127 C in 64 x 64 tiles is 544 blocks, ~4 per H100
+        multiprocessor, too few to hide the tile loads' latency): more blocks, the same flops,
+        C written split_k times.
     precision: wp.tile_matmul's "default" (the tiles' type) or "tf32" (float32 only: tensor-core
-    products of inputs rounded to TF32's 11 significant bits; float32 on the CPU). The
-    preconditioner uses "default"; "tf32" is here for scripts/bench_gemm.py, which found it no
-    faster on an H100 with these tiles (BENCHMARKS.md: the product is bound by its tile loads)."""
-    TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
+        products of inputs rounded to TF32's 11 significant bits; float32 on the CPU). The
+        preconditioner uses "default"; "tf32" is here for scripts/bench_gemm.py, which found it no
+        faster on an H100 with these tiles (BENCHMARKS.md: the product is bound by its tile loads)."""
+    TM, TN, TK, SK = int(tile_m), int(tile_n), int(tile_k), int(split_k)
     if precision not in ("default", "tf32"):
         raise ValueError(f"tile gemm precision must be 'default' or 'tf32'; got {precision!r}")
+    if SK < 1:
+        raise ValueError(f"tile gemm split_k must be >= 1; got {split_k}")
     TF32 = precision == "tf32"
 
-    @wp.kernel(module="unique")
-    def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
-                  C: wp.array2d(dtype=scalar)):
-        i, j = wp.tid()
+    @wp.func
+    def tile_range(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), i: int, j: int, k0: int, k1: int):
         acc = wp.tile_zeros(shape=(TM, TN), dtype=scalar)
-        for k in range(k_tiles):
+        for k in range(k0, k1):
             a = wp.tile_load(A, shape=(TM, TK), offset=(i * TM, k * TK))
             b = wp.tile_load(B, shape=(TK, TN), offset=(k * TK, j * TN))
             if wp.static(TF32):  # the argument must be a literal
                 wp.tile_matmul(a, b, acc, precision="tf32")
             else:
                 wp.tile_matmul(a, b, acc)
-        wp.tile_store(C, acc, offset=(i * TM, j * TN))
+        return acc
+
+    if SK == 1:
+        @wp.kernel(module="unique")
+        def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
+                      C: wp.array2d(dtype=scalar)):
+            i, j = wp.tid()
+            wp.tile_store(C, tile_range(A, B, i, j, 0, k_tiles), offset=(i * TM, j * TN))
+    else:
+        @wp.kernel(module="unique")
+        def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
+                      C: wp.array2d(dtype=scalar)):
+            i, j, s = wp.tid()
+            acc = tile_range(A, B, i, j, (s * k_tiles) // SK, ((s + 1) * k_tiles) // SK)
+            wp.tile_atomic_add(C, acc, offset=(i * TM, j * TN))
 
     return tile_gemm
 

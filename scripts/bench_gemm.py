@@ -10,7 +10,11 @@ sums give ~n 2^-24 at worst, TF32 inputs ~2^-11). X and P are random (P symmetri
 definite, of the trunk's size): the timing does not depend on the values. Run it through the device tool:
 
     python scripts/bench_gemm.py --device cuda:0 [--robots 1024] [--dofs 2127]
-        [--variants float32:default:64x64x32:128 float32:tf32:128x128x32:256 ...]
+        [--variants float32:default:64x64x32:128 float32:tf32:128x128x32:256 float32:default:64x64x32:128:4 ...]
+
+A fifth field splits the inner dimension over that many thread blocks per output tile, their
+partial tiles added by atomics (tile_gemm_kernel split_k; the output zeroed before each product,
+inside the timed launch sequence).
 """
 from __future__ import annotations
 
@@ -25,23 +29,31 @@ sys.path.insert(0, __file__.rsplit("/scripts/", 1)[0])  # kernels/ from a checko
 from kernels.precond import tile_gemm_kernel  # noqa: E402
 
 DEFAULT_VARIANTS = [  # the most telling first (a run cut short keeps them; each compiles for ~40 s on an H100)
-    "float32:default:64x64x32:128", "float32:tf32:64x64x32:128", "float32:default:128x64x32:256",
-    "float32:default:64x128x32:256", "float64:default:64x64x32:128", "float64:default:64x64x16:128",
+    "float32:default:64x64x32:128", "float32:default:64x64x32:128:4", "float64:default:64x64x32:128",
+    "float64:default:64x64x32:128:4", "float32:default:128x64x32:256", "float32:default:64x64x32:128:8",
+    "float32:tf32:64x64x32:128",
 ]
 
 
-def time_product(kernel, X, P, Y, tile, block_dim, device, repeats):
-    """Median seconds of one launch of `kernel` computing Y = X P (synchronised each time)."""
+def time_product(kernel, X, P, Y, tile, block_dim, device, repeats, split_k=1):
+    """Median seconds of one product Y = X P by `kernel` (synchronised each time; with split_k > 1
+    Y is zeroed first, as the preconditioner does)."""
     tm, tn, tk = tile
     B, n = X.shape
-    dims = [-(-B // tm), -(-n // tn)]
+    dims = [-(-B // tm), -(-n // tn)] + ([split_k] if split_k > 1 else [])
     args = [X, P, -(-n // tk), Y]
-    wp.launch_tiled(kernel, dim=dims, block_dim=block_dim, device=device, inputs=args)  # compile, load
+
+    def product():
+        if split_k > 1:
+            Y.zero_()
+        wp.launch_tiled(kernel, dim=dims, block_dim=block_dim, device=device, inputs=args)
+
+    product()  # compile, load
     wp.synchronize_device(device)
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
-        wp.launch_tiled(kernel, dim=dims, block_dim=block_dim, device=device, inputs=args)
+        product()
         wp.synchronize_device(device)
         ts.append(time.perf_counter() - t)
     return float(np.median(ts))
@@ -54,7 +66,7 @@ def main(argv=None):
     ap.add_argument("--dofs", type=int, default=2127, help="n (2127: the 709-node trunk)")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--variants", nargs="*", default=DEFAULT_VARIANTS,
-                    help="state type:precision:robotsxDOFsxinner:threads")
+                    help="state type:precision:robotsxDOFsxinner:threads[:split_k]")
     a = ap.parse_args(argv)
     wp.init()
     dev = wp.get_device(a.device)
@@ -67,10 +79,11 @@ def main(argv=None):
     name = dev.name if dev.is_cuda else "cpu"
     print(f"# {name}, warp {wp.__version__}, {time.strftime('%Y-%m-%d')}: Y = X P, B = {B}, n = {n}, "
           f"{flops / 1e9:.2f} GFLOP per product, median of {a.repeats}")
-    print("| state | precision | tile (robots x DOFs x inner) | threads | ms | TFLOP/s | max error / (|X| |P|) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| state | precision | tile (robots x DOFs x inner) | threads | split k | ms | TFLOP/s | max error / (|X| |P|) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for spec in a.variants:
-        dtype, precision, tile, threads = spec.split(":")
+        dtype, precision, tile, threads, *split = spec.split(":")
+        split = int(split[0]) if split else 1
         tile = tuple(int(t) for t in tile.split("x"))
         scalar = wp.float32 if dtype == "float32" else wp.float64
         npd = np.float32 if dtype == "float32" else np.float64
@@ -79,16 +92,16 @@ def main(argv=None):
         P = wp.array(Pr, dtype=scalar, device=dev)
         Y = wp.zeros((B, n), dtype=scalar, device=dev)
         try:
-            kernel = tile_gemm_kernel(scalar, *tile, precision)
-            sec = time_product(kernel, X, P, Y, tile, int(threads), dev, a.repeats)
+            kernel = tile_gemm_kernel(scalar, *tile, precision, split_k=split)
+            sec = time_product(kernel, X, P, Y, tile, int(threads), dev, a.repeats, split)
         except Exception as e:  # noqa: BLE001 - a tile that does not compile for this card: report, go on
-            print(f"| {dtype} | {precision} | {'x'.join(map(str, tile))} | {threads} | failed: "
+            print(f"| {dtype} | {precision} | {'x'.join(map(str, tile))} | {threads} | {split} | failed: "
                   f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:160]} | | |", flush=True)
             continue
         exact = Xr.astype(np.float64) @ Pr.astype(np.float64)
         scale = np.abs(Xr.astype(np.float64)) @ np.abs(Pr.astype(np.float64))
         err = float(np.max(np.abs(Y.numpy() - exact) / scale))
-        print(f"| {dtype} | {precision} | {'x'.join(map(str, tile))} | {threads} | {1e3 * sec:.3f} | "
+        print(f"| {dtype} | {precision} | {'x'.join(map(str, tile))} | {threads} | {split} | {1e3 * sec:.3f} | "
               f"{flops / sec / 1e12:.2f} | {err:.2e} |", flush=True)
 
 

@@ -124,13 +124,17 @@ def robot_for(key):
 
 
 def gemm_options(specs, dtype):
-    """(storage, RotatedRestInverse options: tile, block_dim) of each "MxNxK:threads[:storage]" in
-    `specs`; the storage defaults to the state's `dtype`."""
+    """(storage, RotatedRestInverse options: tile, block_dim, gemm_split_k) of each
+    "MxNxK:threads[:storage][:kS]" in `specs`; the storage defaults to the state's `dtype`, the
+    split of the inner dimension (kS: S thread blocks per output tile) to 1."""
     out = []
     for spec in specs:
-        tile, threads, *storage = spec.split(":")
+        tile, threads, *rest = spec.split(":")
+        split = [int(r[1:]) for r in rest if r.startswith("k")]
+        storage = [r for r in rest if not r.startswith("k")]
         out.append((storage[0] if storage else dtype,
-                    dict(tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads))))
+                    dict(tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads),
+                         gemm_split_k=split[0] if split else 1)))
     return out
 
 
@@ -186,8 +190,9 @@ def main(argv=None):
                     help="one robot on CUDA: where the packed product reads its x segments from, compared "
                          "(RotatedRestInverse packed_stage_x)")
     ap.add_argument("--gemm", nargs="*", default=["64x64x32:128"],
-                    help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage] "
-                         "(storage: float32 or float64, default the state's type)")
+                    help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage][:kS] "
+                         "(storage: float32 or float64, default the state's type; kS: the inner dimension "
+                         "split over S thread blocks per output tile)")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
                     help="also the rotated-two-level preconditioner with these coarse_modes (fused-cg)")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
@@ -315,7 +320,8 @@ def main(argv=None):
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
                     if product == "gemm":
-                        product = f"gemm ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage})"
+                        split = f", split k {P.split_k}" if P.split_k > 1 else ""
+                        product = f"gemm ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split})"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, cg_matvec=sim.solver.cg_matvec, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, initial_guess=sim.solver.initial_guess,

@@ -234,6 +234,7 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
 @pytest.mark.parametrize("robots_per_thread,product,storage,stage_x,group",
                          [(None, "gemv", "float64", False, 1), (2, "gemv", "float64", False, 1),
                           (None, "gemm", "float64", False, 1), (None, "gemm", "float32", False, 1),
+                          (None, "gemm", "float64", False, 3), (None, "gemm", "float32", False, 5),
                           (None, "packed", "float64", False, 1), (2, "packed", "float64", False, 1),
                           (None, "packed", "float64", True, 1), (2, "packed", "float64", True, 1),
                           (2, "packed", "float64", False, 4)])
@@ -241,7 +242,8 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
     """z_b = R_b A_0^{-1} R_b^T r_b for every robot b of a batch, whatever the grouping of robots
     per thread (2 per thread leaves a padded group of one), the tiles of the gemm product
     (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles; with float32
-    storage in a float64 state, its rows converted to float32 and back) or the packed
+    storage in a float64 state, its rows converted to float32 and back; `group` > 1: its inner
+    dimension split over that many thread blocks per output tile, summed by atomics) or the packed
     upper-triangle blocks (8 x 8, the last one partial), with x read from global memory or
     staged in shared memory, one block or 4 per thread block (the last group partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
@@ -249,7 +251,9 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
     s, m = sim.solver, sim.model
     P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage=storage, robots_per_thread=robots_per_thread,
                                               product=product, tile=(8, 2, 4), packed_block=8,
-                                              packed_stage_x=stage_x, packed_blocks_per_group=group)
+                                              packed_stage_x=stage_x,
+                                              packed_blocks_per_group=group if product == "packed" else 1,
+                                              gemm_split_k=group if product == "gemm" else 1)
     assert P.product == product
     sim.run(0.05, tensions=[0.2, 0.1, 0.0, 0.3, 0.05])  # bent: the nodal rotations are not the identity
     R = P.R.numpy()
@@ -282,6 +286,9 @@ def test_gemm_product_converts_other_storage_types_and_auto_picks_it_for_large_b
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=3).product == "gemm"
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=4).product == "gemv"
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=1).product == "gemv"
+    for split in (0, 100):  # the beam's 99 DOFs per robot make 4 inner tiles of 32
+        with pytest.raises(ModelError, match="gemm_split_k must be between 1 and the product's 4 inner tiles"):
+            RotatedRestInverse(sim.solver, sim.dt, product="gemm", gemm_split_k=split)
     single = ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg")
     assert RotatedRestInverse(single.solver, single.dt).product == "packed"
 

@@ -185,6 +185,10 @@ class RotatedRestInverse:
         packed_blocks_per_group: stored blocks per thread block of the packed product (its
             blocks_per_group; above 1 its x is read from global memory, whatever packed_stage_x).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
+        gemm_split_k: thread blocks per tile of the gemm product's output, each taking a
+            contiguous part of the inner dimension and adding its partial tile by atomics
+            (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops
+            where the output's tiles alone leave the card's multiprocessors idle.
         block_dim: threads per block of the gemm product.
     """
 
@@ -193,7 +197,7 @@ class RotatedRestInverse:
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
                  tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32, packed_stage_x=False,
-                 packed_blocks_per_group=1):
+                 packed_blocks_per_group=1, gemm_split_k=1):
         m = self.model = solver.model
         self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
@@ -247,7 +251,11 @@ class RotatedRestInverse:
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
-            self.gemm = tile_gemm_kernel(pscalar, *self.tile)
+            self.split_k = int(gemm_split_k)
+            if self.split_k < 1 or self.split_k > -(-n // self.tile[2]):
+                raise ModelError(f"gemm_split_k must be between 1 and the product's {-(-n // self.tile[2])} inner "
+                                 f"tiles (n = {n} DOFs per robot, tile {self.tile}); got {gemm_split_k}")
+            self.gemm = tile_gemm_kernel(pscalar, *self.tile, split_k=self.split_k)
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
             self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
@@ -324,7 +332,11 @@ class RotatedRestInverse:
             else:
                 x, y, to_storage, to_state = self.gemm_cast
                 wp.launch(cast_copy, x.size, device=m.device, inputs=list(to_storage))
-            wp.launch_tiled(self.gemm, dim=[-(-self.num_robots // tm), -(-n // tn)], block_dim=self.block_dim,
+            dims = [-(-self.num_robots // tm), -(-n // tn)]
+            if self.split_k > 1:  # the partial tiles are added into y
+                y.zero_()
+                dims.append(self.split_k)
+            wp.launch_tiled(self.gemm, dim=dims, block_dim=self.block_dim,
                             device=m.device, inputs=[x, self.P, -(-n // tk), y])
             if self.gemm_cast is not None:
                 wp.launch(cast_copy, y.size, device=m.device, inputs=list(to_state))
