@@ -281,10 +281,11 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default", split_
 
     split_k: the inner dimension's k tiles are split in `split_k` contiguous ranges, one thread
         block each, whose partial tiles are added into C by tile atomics (C must be zeroed
-        before the launch). For products whose grid of C tiles alone is too small to keep every
-        multiprocessor busy (a 1024 x 2127 C in 64 x 64 tiles is 544 blocks, ~4 per H100
-        multiprocessor, too few to hide the tile loads' latency): more blocks, the same flops,
-        C written split_k times.
+        before the launch): more thread blocks for the same flops, C written split_k times, for
+        grids of C tiles too small to fill the card (a 1024 x 2127 C in 64 x 64 tiles is 544
+        blocks, ~4 per H100 multiprocessor). On an H100 it did not pay for that product: a
+        1024-robot float64 batch stepped in 53.7 ms with split_k 4 against 45.2 ms without
+        (BENCHMARKS.md, session 7).
     precision: wp.tile_matmul's "default" (the tiles' type) or "tf32" (float32 only: tensor-core
         products of inputs rounded to TF32's 11 significant bits; float32 on the CPU). The
         preconditioner uses "default"; "tf32" is here for scripts/bench_gemm.py, which found it no

@@ -187,8 +187,8 @@ class RotatedRestInverse:
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
         gemm_split_k: thread blocks per tile of the gemm product's output, each taking a
             contiguous part of the inner dimension and adding its partial tile by atomics
-            (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops
-            where the output's tiles alone leave the card's multiprocessors idle.
+            (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops.
+            1 (default): 4 was slower for a 1024-robot batch on an H100 (BENCHMARKS.md, session 7).
         block_dim: threads per block of the gemm product.
     """
 
