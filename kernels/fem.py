@@ -101,6 +101,13 @@ def fem_kernels(scalar):
             return -vec3(Bm[0, 0] + Bm[1, 0] + Bm[2, 0], Bm[0, 1] + Bm[1, 1] + Bm[2, 1], Bm[0, 2] + Bm[1, 2] + Bm[2, 2])
         return vec3(Bm[j - 1, 0], Bm[j - 1, 1], Bm[j - 1, 2])
 
+    @wp.func
+    def rest_block(B: mat33, V: scalar, m: scalar, l: scalar, j: int, k: int):
+        # K0_jk of a tet: the linear isotropic stiffness between its local nodes j and k
+        gj = shape_gradient(B, j)
+        gk = shape_gradient(B, k)
+        return V * (m * wp.dot(gj, gk) * wp.identity(3, scalar) + m * wp.outer(gk, gj) + l * wp.outer(gj, gk))
+
     @wp.kernel(module="unique")
     def corotated_forces(
         x: wp.array(dtype=vec3),
@@ -148,11 +155,49 @@ def fem_kernels(scalar):
             wp.atomic_add(Kw, nj, V * (R * (Pw * gj)))
         if write_blocks != 0:
             for j in range(4):
-                gj = shape_gradient(B, j)
                 for k in range(4):
-                    gk = shape_gradient(B, k)
-                    K0 = V * (m * wp.dot(gj, gk) * wp.identity(3, scalar) + m * wp.outer(gk, gj) + l * wp.outer(gj, gk))
+                    K0 = rest_block(B, V, m, l, j, k)
                     wp.atomic_add(blocks, block_index[e, j * 4 + k], k_scale * (R * K0 * wp.transpose(R)))
+
+    @wp.kernel(module="unique")
+    def gather_blocks(
+        mass_blocks: wp.array(dtype=mat33),
+        c_mass: scalar,
+        k_scale: scalar,
+        contrib_offsets: wp.array(dtype=wp.int32),
+        contrib: wp.array(dtype=wp.int32),
+        Bm: wp.array(dtype=mat33),
+        vol: wp.array(dtype=scalar),
+        mu: wp.array(dtype=scalar),
+        lam: wp.array(dtype=scalar),
+        rot: wp.array(dtype=mat33),
+        block_row: wp.array(dtype=wp.int32),
+        block_col: wp.array(dtype=wp.int32),
+        fixed: wp.array(dtype=wp.int32),
+        blocks: wp.array(dtype=mat33),
+    ):
+        """One thread per nonzero block b = (i, j) of the step matrix, no atomics:
+        blocks[b] = c_mass M_b + k_scale sum R_e K0_e,jk R_e^T over the (tet e, local pair jk)
+        that touch it (contrib[t] = 16 e + 4 j + k for t in contrib_offsets[b] .. [b + 1], the
+        element rotations R_e of the force kernel), then project_fixed_blocks' rule. The same
+        matrix as set_scaled + corotated_forces(write_blocks=1) + project_fixed_blocks."""
+        b = wp.tid()
+        acc = c_mass * mass_blocks[b]
+        for t in range(contrib_offsets[b], contrib_offsets[b + 1]):
+            c = contrib[t]
+            e = c // 16
+            jk = c - 16 * e
+            j = jk // 4
+            R = rot[e]
+            acc = acc + k_scale * (R * rest_block(Bm[e], vol[e], mu[e], lam[e], j, jk - 4 * j) * wp.transpose(R))
+        r = block_row[b]
+        col = block_col[b]
+        if fixed[r] != 0 or fixed[col] != 0:
+            if r == col:
+                acc = wp.identity(3, scalar)
+            else:
+                acc = mat33()
+        blocks[b] = acc
 
     @wp.kernel(module="unique")
     def tangent_blocks(
@@ -324,6 +369,7 @@ def fem_kernels(scalar):
         polar_rotation=polar_rotation,
         corotated_forces=corotated_forces,
         tangent_blocks=tangent_blocks,
+        gather_blocks=gather_blocks,
         set_scaled=set_scaled,
         project_fixed_blocks=project_fixed_blocks,
         lumped_mass_times=lumped_mass_times,

@@ -38,6 +38,7 @@ import warp as wp
 import warpsoft as ws
 from warpsoft.batch import batch
 from warpsoft.fused_cg import FusedCG
+from warpsoft.integrator import ImplicitEuler
 from warpsoft.preconditioner import RotatedRestInverse
 
 from bench_gpu import equilibrium_positions, robot_for
@@ -105,6 +106,8 @@ def main(argv=None):
     ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv"],
                     help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
     ap.add_argument("--initial-guess", default="auto")
+    ap.add_argument("--assembly", nargs="*", default=["atomic", "gather"], choices=["atomic", "gather"],
+                    help="the step matrix's summations timed (ImplicitEuler assembly)")
     a = ap.parse_args(argv)
     dev = wp.get_device(a.device)
     robot = robot_for(a.size)
@@ -165,8 +168,11 @@ def main(argv=None):
     row("outside the CG iterations", "step - iterations x iteration", step_us - its * it_us)
     # the step's parts outside the CG, last: they overwrite the solver's matrix and guess history
     st, few = sim.state, max(1, a.reps // 10)
-    row("assembly", "forces, blocks, cables, rhs, rotations", per_launch_us(
-        lambda: s.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=False), dev, few))
+    for assembly in a.assembly:
+        s_a = s if assembly == s.assembly else ImplicitEuler(m, linear_solver="fused-cg", assembly=assembly)
+        s_a.preconditioner = s.preconditioner  # its nodal rotations are refreshed too
+        row("assembly", f"{assembly}: forces, blocks, cables, rhs, rotations", per_launch_us(
+            lambda: s_a.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=False), dev, few))
     if s.guess is not None:
         row("projection guess", "project + record", per_launch_us(
             lambda: (s.guess.project(m.A, s.rhs, s.dv), s.guess.record(s.dv)), dev, few))

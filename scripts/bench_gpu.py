@@ -193,6 +193,8 @@ def main(argv=None):
                     help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage][:kS] "
                          "(storage: float32 or float64, default the state's type; kS: the inner dimension "
                          "split over S thread blocks per output tile)")
+    ap.add_argument("--assembly", nargs="*", default=["atomic"], choices=["atomic", "gather"],
+                    help="how the step matrix's blocks are summed (ImplicitEuler assembly), compared")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
                     help="also the rotated-two-level preconditioner with these coarse_modes (fused-cg)")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
@@ -225,9 +227,9 @@ def main(argv=None):
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         u = np.full(robot.num_cables, 0.05)
         for dtype in a.dtypes:
-            for (solver, pre, product, graph, f), guess, storage, px in itertools.product(
+            for (solver, pre, product, graph, f), guess, storage, px, assembly in itertools.product(
                     variants(a.device, 3 * robot.num_nodes, a.dense_max_dofs, a.solvers, fused, a.two_level),
-                    a.initial_guess, a.single_storage, a.packed_x):
+                    a.initial_guess, a.single_storage, a.packed_x, a.assembly):
                 if px != a.packed_x[0] and product != "packed":
                     continue  # where x is read from matters to the packed product only
                 if product in ("-", "gemv", "packed") and product not in a.single_products and solver != "scipy-lagged-lu":
@@ -237,7 +239,7 @@ def main(argv=None):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product in ("gemv", "packed") else "auto")
-                opts.update(initial_guess=guess, preconditioner_storage=storage)
+                opts.update(initial_guess=guess, preconditioner_storage=storage, assembly=assembly)
                 if product == "packed":
                     popts = dict(packed_stage_x=px == "shared")
                     if a.packed_block is not None:
@@ -253,6 +255,8 @@ def main(argv=None):
                     block = f", {a.packed_block}x{a.packed_block} blocks" if product == "packed" and a.packed_block else ""
                     block += ", x staged" if product == "packed" and px == "shared" else ""
                     product = f"{product} ({storage}{block})"
+                if assembly != "atomic":
+                    product = f"{product}, {assembly} assembly"
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "
@@ -287,31 +291,34 @@ def main(argv=None):
                 # gemm: the stored inverse in the state's type unless a --gemm variant says otherwise
                 # fused-cg once per --cg-matvec (a thread per node row, or per nonzero block: coalesced reads)
                 matvecs = lambda solver: a.cg_matvec if solver == "fused-cg" else ["rows"]
-                configs = [(None, None, None, None, {}, "rows", a.initial_guess[0])] if dev.is_cpu else [
-                    (solver, "rotated-rest-inverse", p, storage, g, mv, guess)
-                    for guess in a.initial_guess
+                configs = [(None, None, None, None, {}, "rows", a.initial_guess[0], "atomic")] if dev.is_cpu else [
+                    (solver, "rotated-rest-inverse", p, storage, g, mv, guess, asm)
+                    for asm in a.assembly for guess in a.initial_guess
                     for solver in a.solvers for mv in matvecs(solver) for p in a.products
                     for storage, g in (gemm_options(a.gemm, dtype) if p == "gemm" else [("float32", {})])] + [
-                    (solver, "rotated-two-level", k, None, {}, mv, guess) for guess in a.initial_guess
-                    for solver in a.solvers for mv in matvecs(solver) for k in a.two_level]
+                    (solver, "rotated-two-level", k, None, {}, mv, guess, asm) for asm in a.assembly
+                    for guess in a.initial_guess for solver in a.solvers for mv in matvecs(solver)
+                    for k in a.two_level]
                 opts = dict(initial_guess=a.initial_guess[0])
                 if not dev.is_cpu:
                     opts.update(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
-                for solver, pre, product, storage, pre_opts, mv, guess in configs:
+                for solver, pre, product, storage, pre_opts, mv, guess, asm in configs:
                     if pre == "rotated-two-level":  # "product": its coarse_modes
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product,
-                                             preconditioner_options={}, cg_matvec=mv, initial_guess=guess)
+                                             preconditioner_options={}, cg_matvec=mv, initial_guess=guess,
+                                             assembly=asm)
                         sim.reset(positions=layout.join([q_eq] * B))
                     elif product is not None:
                         # the same simulator (model, batch) with another solver: new preconditioner, captures
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, preconditioner_product=product,
                                              preconditioner_storage=storage, preconditioner_options=pre_opts,
-                                             cg_matvec=mv, initial_guess=guess)
+                                             cg_matvec=mv, initial_guess=guess, assembly=asm)
                         sim.reset(positions=layout.join([q_eq] * B))
-                    got = try_measure(sim, u, a.steps, f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts} {guess}")
+                    got = try_measure(sim, u, a.steps,
+                                      f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts} {guess} {asm}")
                     if got is None:
                         continue
                     ms, its, failed = got
@@ -322,9 +329,12 @@ def main(argv=None):
                     if product == "gemm":
                         split = f", split k {P.split_k}" if P.split_k > 1 else ""
                         product = f"gemm ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split})"
+                    if sim.solver.assembly != "atomic":
+                        product = f"{product}, {sim.solver.assembly} assembly"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, cg_matvec=sim.solver.cg_matvec, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, initial_guess=sim.solver.initial_guess,
+                               assembly=sim.solver.assembly,
                                ms_per_step=ms,
                                robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its, unconverged=failed,
                                ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)

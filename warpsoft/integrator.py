@@ -63,6 +63,7 @@ LINEAR_SOLVERS = ("auto", "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-c
 INITIAL_GUESSES = {"zero": 0, "previous": 1, "linear": 2, "quadratic": 3}
 PROJECTION = "projection"  # warpsoft.guess.ProjectionGuess: the Galerkin projection on the last solutions
 GUESSLESS_SOLVERS = ("scipy-direct", "scipy-lagged-lu")  # overwrite dv without reading it: no guess to make
+ASSEMBLIES = ("atomic", "gather")  # how ImplicitEuler.assemble sums the step matrix's blocks
 DEVICE_SOLVERS = ("warp-cg", "fused-cg")  # the solvers whose step stays on the Warp device (capturable)
 
 
@@ -104,6 +105,11 @@ class ImplicitEuler:
             projection saves 11-14 % under changing pulls but costs 1-4 % more under constant
             ones: BENCHMARKS.md). The solution is the same to the solve's tolerance.
         guess_history: the solutions "projection" keeps (1 to 16).
+        assembly: how the step matrix's 3x3 blocks are summed each step: "atomic" (default:
+            each tet adds its 16 blocks by atomics in the force kernel) or "gather" (one thread per
+            nonzero block sums the tets that touch it, no atomics: kernels/fem.py gather_blocks;
+            the same matrix to rounding, for large batches whose 16 atomics per tet are most of the
+            assembly's time on a GPU: 8.2 ms of a 1024-robot step on an H100, BENCHMARKS.md).
         preconditioner_options: further keyword arguments of the preconditioner's class
             (warpsoft.preconditioner; e.g. {"tile": (128, 64, 32), "block_dim": 256} for
             RotatedRestInverse's gemm product, {"packed_block": 64} for its packed one). With
@@ -114,7 +120,7 @@ class ImplicitEuler:
                  max_speed=1.0e3, refactor_iterations=20, preconditioner="auto", preconditioner_storage="float32",
                  dense_max_dofs=12000, preconditioner_product="auto", cg_unroll=2, cg_matvec="rows",
                  cg_block_dim=256, coarse_modes=64, preconditioner_options=None, initial_guess="auto",
-                 guess_history=8):
+                 guess_history=8, assembly="atomic"):
         if preconditioner not in PRECONDITIONERS:
             raise ModelError(f"preconditioner must be one of {PRECONDITIONERS}; got {preconditioner!r}")
         if linear_solver not in LINEAR_SOLVERS:
@@ -128,6 +134,8 @@ class ImplicitEuler:
         if initial_guess not in INITIAL_GUESSES and initial_guess != PROJECTION:
             raise ModelError(f"initial_guess must be 'auto', {PROJECTION!r} or one of {tuple(INITIAL_GUESSES)}; "
                              f"got {initial_guess!r}")
+        if assembly not in ASSEMBLIES:
+            raise ModelError(f"assembly must be one of {ASSEMBLIES}; got {assembly!r}")
         if int(newton_iterations) < 1:
             raise ModelError(f"newton_iterations must be >= 1; got {newton_iterations}")
         self.model = model
@@ -141,6 +149,13 @@ class ImplicitEuler:
         self.f_el, self.Kw, self.f_c, self.Mv, self.Mv_n = z(), z(), z(), z(), z()
         self.w, self.rhs, self.dv, self.y, self.v_k = z(), z(), z(), z(), z()
         self.rot = wp.zeros(m.num_tets, dtype=m.mat33, device=dev)
+        self.assembly = assembly
+        if assembly == "gather":  # the (tet, local pair) of each nonzero block, blocks in order
+            bi = m.block_index.numpy().ravel()  # entry 16 e + 4 j + k: block of (tets[e, j], tets[e, k])
+            order = np.argsort(bi, kind="stable").astype(np.int32)
+            offsets = np.concatenate([[0], np.cumsum(np.bincount(bi, minlength=m.nnzb))]).astype(np.int32)
+            self.contrib = wp.array(order, dtype=wp.int32, device=dev)
+            self.contrib_offsets = wp.array(offsets, dtype=wp.int32, device=dev)
         self.energy = wp.zeros(m.num_tets, dtype=m.scalar, device=dev)
         self.lengths = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=dev)
         self.flag = wp.array([np.iinfo(np.int32).max], dtype=wp.int32, device=dev)
@@ -232,13 +247,19 @@ class ImplicitEuler:
         """Fill self.model.A and self.rhs for the iterate (y, v_k); `first`: v_k is v_n."""
         m, k, dev = self.model, self.model.kernels, self.model.device
         S = m.scalar
-        wp.launch(k["set_scaled"], m.nnzb, inputs=[m.M.values, S(1.0 + h * m.alpha), m.A.values], device=dev)
+        gather = self.assembly == "gather"
+        if not gather:
+            wp.launch(k["set_scaled"], m.nnzb, inputs=[m.M.values, S(1.0 + h * m.alpha), m.A.values], device=dev)
         self.f_el.zero_()
         self.Kw.zero_()
         wp.launch(k["damping_work_vector"], m.num_nodes, inputs=[v_k, q_n, y, S(h), S(m.beta), self.w], device=dev)
         wp.launch(k["corotated_forces"], m.num_tets, device=dev, inputs=[
             y, self.w, m.tets, m.Bm, m.vol, m.mu, m.lam, m.polar_iterations, S(h * m.beta + h * h),
-            m.block_index, 1, self.f_el, self.Kw, self.rot, self.energy, m.A.values])
+            m.block_index, 0 if gather else 1, self.f_el, self.Kw, self.rot, self.energy, m.A.values])
+        if gather:  # the blocks from the element rotations just written, mass and fixed nodes included
+            wp.launch(k["gather_blocks"], m.nnzb, device=dev, inputs=[
+                m.M.values, S(1.0 + h * m.alpha), S(h * m.beta + h * h), self.contrib_offsets, self.contrib,
+                m.Bm, m.vol, m.mu, m.lam, self.rot, m.block_row, m.block_col, m.fixed, m.A.values])
         # the elastic kernel scales the blocks it writes by h b + h^2; Kw holds K w unscaled
         self.f_c.zero_()
         self.lengths.zero_()
@@ -251,8 +272,9 @@ class ImplicitEuler:
             wp.copy(self.Mv_n, self.Mv)
         wp.launch(k["step_rhs"], m.num_nodes, device=dev, inputs=[
             self.f_el, m.f_ext, self.f_c, self.Kw, self.Mv, self.Mv_n, m.fixed, S(h), S(m.alpha), self.rhs])
-        wp.launch(k["project_fixed_blocks"], m.nnzb, inputs=[m.block_row, m.block_col, m.fixed, m.A.values],
-                  device=dev)
+        if not gather:
+            wp.launch(k["project_fixed_blocks"], m.nnzb, inputs=[m.block_row, m.block_col, m.fixed, m.A.values],
+                      device=dev)
         if self.preconditioner is not None:
             self.preconditioner.update()
 
