@@ -327,6 +327,32 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default", split_
 
 
 @functools.lru_cache(maxsize=None)
+def grouped_gemm_kernel(scalar, tile_m, tile_n, tile_k):
+    """C[:, c_col[p] + j] += sum_k A[:, a_col[p] + k] B[p rows_per_problem + k, j] for every problem
+    p: many products of column blocks of A with stacked right factors, one launch, launched with
+    wp.launch_tiled over (ceil(M/tile_m), N/tile_n, problems) where N is the problems' (padded)
+    output width and k_tiles = rows_per_problem / tile_k. Partial tiles are summed into C by tile
+    atomics (C must be zeroed first), so a padded right factor (zero rows past its block's columns,
+    zero columns past its outputs) reads its neighbours' entries of A only against zeros and adds
+    only zeros to its neighbours' entries of C. The HODLR rest inverse's product (warpsoft.hodlr)."""
+    TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
+
+    @wp.kernel(module="unique")
+    def grouped_gemm(A: wp.array2d(dtype=scalar), a_col: wp.array(dtype=wp.int32), B: wp.array2d(dtype=scalar),
+                     rows_per_problem: int, k_tiles: int, C: wp.array2d(dtype=scalar),
+                     c_col: wp.array(dtype=wp.int32)):
+        i, j, p = wp.tid()
+        acc = wp.tile_zeros(shape=(TM, TN), dtype=scalar)
+        for k in range(k_tiles):
+            a = wp.tile_load(A, shape=(TM, TK), offset=(i * TM, a_col[p] + k * TK))
+            b = wp.tile_load(B, shape=(TK, TN), offset=(p * rows_per_problem + k * TK, j * TN))
+            wp.tile_matmul(a, b, acc)
+        wp.tile_atomic_add(C, acc, offset=(i * TM, c_col[p] + j * TN))
+
+    return grouped_gemm
+
+
+@functools.lru_cache(maxsize=None)
 def row_dot_kernel(scalar):
     """C[b, j] = sum_i W[j, i] X[b, i]: one thread block per (row j of W, row b of X), its threads
     striding over i and summing in shared memory (launch dims (rows of W, rows of X, block_dim)).

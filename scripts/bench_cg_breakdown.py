@@ -103,7 +103,7 @@ def main(argv=None):
                          "per thread block)")
     ap.add_argument("--equilibrium-cache", default=None)
     ap.add_argument("--batch", type=int, default=1, help="robots in the batch (1: one robot, packed product)")
-    ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv"],
+    ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv", "hodlr"],
                     help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
     ap.add_argument("--initial-guess", default="auto")
     ap.add_argument("--assembly", nargs="*", default=["atomic", "gather"], choices=["atomic", "gather"],
@@ -119,7 +119,7 @@ def main(argv=None):
         q_eq = layout.join([q_eq] * a.batch)
         u = np.random.default_rng(a.batch).uniform(0.0, 0.1, robot.num_cables)
         opts = dict(preconditioner_product=a.batch_product,
-                    preconditioner_storage=a.dtype if a.batch_product == "gemm" else "float32")
+                    preconditioner_storage=a.dtype if a.batch_product in ("gemm", "hodlr") else "float32")
         a.packed = []
     sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, linear_solver="fused-cg",
                        preconditioner="rotated-rest-inverse", initial_positions=q_eq, initial_guess=a.initial_guess,

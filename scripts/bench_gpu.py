@@ -68,7 +68,9 @@ def cg_iteration_bytes(solver):
     n3 = 3 * model.num_nodes
     bsr = model.nnzb * (9 * s + 4) + model.nnzb * 3 * s + n3 * s + 6 * 2 * n3 * s
     pre = solver.preconditioner
-    dense = [getattr(pre, name, None) for name in ("P", "V", "W")]  # the dense inverse, or the coarse space
+    if hasattr(pre, "stored_arrays"):  # the rotated rest inverse: dense, packed or HODLR
+        return bsr + sum(d.capacity for d in pre.stored_arrays())
+    dense = [getattr(pre, name, None) for name in ("V", "W")]  # the two-level coarse space
     return bsr + sum(d.capacity for d in dense if d is not None)
 
 
@@ -173,7 +175,8 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 16])
     ap.add_argument("--batch-meshes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
-    ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"], choices=["gemv", "packed", "gemm"],
+    ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"],
+                    choices=["gemv", "packed", "gemm", "hodlr"],
                     help="the batches' dense preconditioner products compared on CUDA")
     ap.add_argument("--single-products", nargs="*", default=["-", "gemv", "packed"], choices=["-", "gemv", "packed"],
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
@@ -295,7 +298,7 @@ def main(argv=None):
                     (solver, "rotated-rest-inverse", p, storage, g, mv, guess, asm)
                     for asm in a.assembly for guess in a.initial_guess
                     for solver in a.solvers for mv in matvecs(solver) for p in a.products
-                    for storage, g in (gemm_options(a.gemm, dtype) if p == "gemm" else [("float32", {})])] + [
+                    for storage, g in (gemm_options(a.gemm, dtype) if p in ("gemm", "hodlr") else [("float32", {})])] + [
                     (solver, "rotated-two-level", k, None, {}, mv, guess, asm) for asm in a.assembly
                     for guess in a.initial_guess for solver in a.solvers for mv in matvecs(solver)
                     for k in a.two_level]
@@ -326,9 +329,11 @@ def main(argv=None):
                     P = sim.solver.preconditioner
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
-                    if product == "gemm":
-                        split = f", split k {P.split_k}" if P.split_k > 1 else ""
-                        product = f"gemm ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split})"
+                    if product in ("gemm", "hodlr"):
+                        split = f", split k {P.split_k}" if P.split_k > 1 and product == "gemm" else ""
+                        form = (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, rank <= {P.hodlr_form.max_rank()}"
+                                if product == "hodlr" else "")
+                        product = f"{product} ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split}{form})"
                     if sim.solver.assembly != "atomic":
                         product = f"{product}, {sim.solver.assembly} assembly"
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,

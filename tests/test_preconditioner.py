@@ -235,6 +235,7 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
                          [(None, "gemv", "float64", False, 1), (2, "gemv", "float64", False, 1),
                           (None, "gemm", "float64", False, 1), (None, "gemm", "float32", False, 1),
                           (None, "gemm", "float64", False, 3), (None, "gemm", "float32", False, 5),
+                          (None, "hodlr", "float64", False, 1), (None, "hodlr", "float32", False, 1),
                           (None, "packed", "float64", False, 1), (2, "packed", "float64", False, 1),
                           (None, "packed", "float64", True, 1), (2, "packed", "float64", True, 1),
                           (2, "packed", "float64", False, 4)])
@@ -243,7 +244,8 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
     per thread (2 per thread leaves a padded group of one), the tiles of the gemm product
     (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles; with float32
     storage in a float64 state, its rows converted to float32 and back; `group` > 1: its inner
-    dimension split over that many thread blocks per output tile, summed by atomics) or the packed
+    dimension split over that many thread blocks per output tile, summed by atomics; "hodlr": the
+    grouped products of the HODLR form's padded pieces, against the matrix that form stands for) or the packed
     upper-triangle blocks (8 x 8, the last one partial), with x read from global memory or
     staged in shared memory, one block or 4 per thread block (the last group partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])

@@ -87,7 +87,8 @@ class ImplicitEuler:
         dense_max_dofs: the largest robot (in DOFs) "auto" gives the dense preconditioner.
         preconditioner_product: the dense preconditioner's product, one of
             warpsoft.preconditioner.DENSE_PRODUCTS ("auto", "gemv", "packed": half the bytes,
-            "gemm": a tiled matrix-matrix product over the robots of a batch; see
+            "gemm": a tiled matrix-matrix product over the robots of a batch, "hodlr": the same
+            over the inverse's hierarchically compressed form; see
             warpsoft.preconditioner.RotatedRestInverse).
         cg_unroll: of "fused-cg", CG iterations per test of its device loop's condition
             (warpsoft.fused_cg.FusedCG; 2: the fastest of 1, 2, 4 for the 1577-node trunk on an H100).

@@ -47,7 +47,8 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import (cast_copy, invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
+from kernels.precond import (cast_copy, grouped_gemm_kernel, invert_diagonal_blocks, packed_symmetric_kernel,
+                             precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
 
 from .errors import ModelError
@@ -55,7 +56,7 @@ from .errors import ModelError
 log = logging.getLogger("warpsoft")
 
 PRECONDITIONERS = ("auto", "block-jacobi", "rotated-rest-inverse", "rotated-two-level")
-DENSE_PRODUCTS = ("auto", "gemv", "packed", "gemm")
+DENSE_PRODUCTS = ("auto", "gemv", "packed", "gemm", "hodlr")
 
 
 class BlockJacobi:
@@ -185,6 +186,16 @@ class RotatedRestInverse:
         packed_blocks_per_group: stored blocks per thread block of the packed product (its
             blocks_per_group; above 1 its x is read from global memory, whatever packed_stage_x).
         gemm_min_robots: the smallest batch "auto" gives the gemm product.
+        hodlr_levels, hodlr_tol: product="hodlr": A_0^{-1} in HODLR form (warpsoft.hodlr:
+            `hodlr_levels` bisections of the DOFs, off-diagonal blocks truncated at `hodlr_tol`
+            times its norm), its pieces multiplied over the robots by grouped tile products with
+            the gemm product's tile and threads (each piece padded to multiples of the tile). On
+            the 709- and 1577-node trunks 3 levels at 1e-7 take 18 and 17 % of the dense
+            product's multiply-adds (38 and 32 % with the 64-wide tiles' padding) for the same CG
+            iterations (scripts/study_hodlr.py; a 4-robot batch of the 709-node trunk on this CPU
+            took the same iterations, +-1, as the gemm product); 1e-5 already costs 6-18 times the
+            iterations. The robots' nodes must be numbered along the body (as the generated trunks
+            are) for the ranks to be low. Not yet measured on a GPU.
         gemm_split_k: thread blocks per tile of the gemm product's output, each taking a
             contiguous part of the inner dimension and adding its partial tile by atomics
             (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops.
@@ -197,7 +208,7 @@ class RotatedRestInverse:
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
                  tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32, packed_stage_x=False,
-                 packed_blocks_per_group=1, gemm_split_k=1):
+                 packed_blocks_per_group=1, gemm_split_k=1, hodlr_levels=3, hodlr_tol=1e-7):
         m = self.model = solver.model
         self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
@@ -239,15 +250,18 @@ class RotatedRestInverse:
             self.packed_stage_x = bool(packed_stage_x) and self.packed_group == 1
             self.packed = packed_symmetric_kernel(m.scalar, pscalar, RB, T, self.packed_stage_x, self.packed_group)
             rows = nb * T
+        elif product == "hodlr":
+            rows = n  # self.P: the HODLR leaves, set by _build_hodlr
         else:
             self.P = wp.array(A0inv, dtype=pscalar, device=m.device)
             rows = n
+        A0inv_host = A0inv if product == "hodlr" else None
         del A0inv
         N, dev = m.num_nodes, m.device
         self.rotations = NodalRotations(solver)
         self.R = self.rotations.R
         self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)  # the product A_0^{-1} R^T r, one vec3 per node
-        if product == "gemm":
+        if product in ("gemm", "hodlr"):
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
@@ -255,7 +269,10 @@ class RotatedRestInverse:
             if self.split_k < 1 or self.split_k > -(-n // self.tile[2]):
                 raise ModelError(f"gemm_split_k must be between 1 and the product's {-(-n // self.tile[2])} inner "
                                  f"tiles (n = {n} DOFs per robot, tile {self.tile}); got {gemm_split_k}")
-            self.gemm = tile_gemm_kernel(pscalar, *self.tile, split_k=self.split_k)
+            if product == "gemm":
+                self.gemm = tile_gemm_kernel(pscalar, *self.tile, split_k=self.split_k)
+            else:
+                self._build_hodlr(A0inv_host, pscalar, hodlr_levels, hodlr_tol)
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
             self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
@@ -278,6 +295,37 @@ class RotatedRestInverse:
         n3 = 3 * N
         self.operator = wla.LinearOperator((n3, n3), m.mat33, dev, self._matvec)
 
+    def _build_hodlr(self, A0inv, pscalar, levels, tol):
+        """The HODLR form of A0inv and the grouped products' operands on the device."""
+        from math import lcm
+
+        from .hodlr import hodlr
+
+        m, dev = self.model, self.model.device
+        tm, tn, tk = self.tile
+        form = self.hodlr_form = hodlr(A0inv, levels=levels, tol=tol, granule=lcm(tn, tk))
+        self.hodlr_levels, self.hodlr_tol = len(form.levels), float(tol)
+        leaves, levels_, t_width = form.stacked()
+        i32 = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=wp.int32, device=dev)
+        arr = lambda a: wp.array(a, dtype=pscalar, device=dev)
+        a_col, c_col, D = leaves
+        S = D.shape[1]
+        self.P = arr(D)
+        # (input "x" or "T", a_col, right factors, rows per problem, output width, output "y" or "T", c_col)
+        self.hodlr_launches = [("x", i32(a_col), self.P, S, S, "y", i32(c_col))]
+        for (ra, rc, Br, Sl, K), (pa, pc, Bp, K2, Sl2) in levels_:
+            self.hodlr_launches.append(("x", i32(ra), arr(Br), Sl, K, "T", i32(rc)))
+            self.hodlr_launches.append(("T", i32(pa), arr(Bp), K2, Sl2, "y", i32(pc)))
+        self.hodlr_T = wp.zeros((self.num_robots, max(t_width, 1)), dtype=pscalar, device=dev)
+        self.gemm = grouped_gemm_kernel(pscalar, tm, tn, tk)
+
+    def stored_arrays(self):
+        """The device arrays the product reads each CG iteration (the dense inverse, or the HODLR
+        form's leaves and factors)."""
+        if self.product == "hodlr":
+            return [B for _, _, B, *_ in self.hodlr_launches]
+        return [self.P]
+
     @staticmethod
     def dense_inverse(A):
         """Inverse of a dense SPD matrix by Cholesky (LAPACK potrf/potri), symmetrised."""
@@ -292,6 +340,8 @@ class RotatedRestInverse:
 
     def dense(self):
         """A_0^{-1} as stored (n x n numpy array, the storage type), whichever the product's layout."""
+        if self.product == "hodlr":
+            return self.hodlr_form.dense()
         P = self.P.numpy()
         if self.product != "packed":
             return P
@@ -313,7 +363,7 @@ class RotatedRestInverse:
         robots_per_group, the robots interleaved in one entry of t1)."""
         io = dict(y=self.t2, nodes_per_robot=self.robot_nodes, groups=self.groups,
                   robots_per_group=self.robots_per_thread)
-        if self.product == "gemm":
+        if self.product in ("gemm", "hodlr"):
             return dict(io, inp_nodes=self.gemm_in)
         return dict(io, inp_flat=self.t1_flat)
 
@@ -325,19 +375,28 @@ class RotatedRestInverse:
     def _product(self, S, F, tol_sq, cg_step):
         m = self.model
         n = 3 * self.robot_nodes
-        if self.product == "gemm":
+        if self.product in ("gemm", "hodlr"):
             tm, tn, tk = self.tile
             if self.gemm_cast is None:
                 x, y = self.gemm_rows, self.t2_rows
             else:
                 x, y, to_storage, to_state = self.gemm_cast
                 wp.launch(cast_copy, x.size, device=m.device, inputs=list(to_storage))
-            dims = [-(-self.num_robots // tm), -(-n // tn)]
-            if self.split_k > 1:  # the partial tiles are added into y
+            if self.product == "hodlr":  # every piece adds into y (and T) by tile atomics
                 y.zero_()
-                dims.append(self.split_k)
-            wp.launch_tiled(self.gemm, dim=dims, block_dim=self.block_dim,
-                            device=m.device, inputs=[x, self.P, -(-n // tk), y])
+                self.hodlr_T.zero_()
+                io = dict(x=x, y=y, T=self.hodlr_T)
+                for src, a_col, B, rows, width, dst, c_col in self.hodlr_launches:
+                    wp.launch_tiled(self.gemm, dim=[-(-self.num_robots // tm), width // tn, a_col.shape[0]],
+                                    block_dim=self.block_dim, device=m.device,
+                                    inputs=[io[src], a_col, B, rows, rows // tk, io[dst], c_col])
+            else:
+                dims = [-(-self.num_robots // tm), -(-n // tn)]
+                if self.split_k > 1:  # the partial tiles are added into y
+                    y.zero_()
+                    dims.append(self.split_k)
+                wp.launch_tiled(self.gemm, dim=dims, block_dim=self.block_dim,
+                                device=m.device, inputs=[x, self.P, -(-n // tk), y])
             if self.gemm_cast is not None:
                 wp.launch(cast_copy, y.size, device=m.device, inputs=list(to_state))
             return False
@@ -356,7 +415,7 @@ class RotatedRestInverse:
 
     def _matvec(self, x, y, z, alpha, beta):
         m, k = self.model, self.kernels
-        if self.product == "gemm":
+        if self.product in ("gemm", "hodlr"):
             wp.launch(k["rotate_transpose_nodes"], m.num_nodes, device=m.device, inputs=[self.R, x, self.gemm_in])
             self._product(None, None, 0.0, 0)
         else:

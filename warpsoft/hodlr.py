@@ -1,0 +1,144 @@
+"""The rest inverse in HODLR form (hierarchically off-diagonal low-rank), for the batch's product.
+
+A_0^{-1} of a slender robot whose nodes are numbered along its length couples two halves of the
+body through a thin cross-section, so its off-diagonal blocks are numerically of low rank
+(scripts/study_hodlr.py: ranks 57 and 123 of 1063 and 2365 at 1e-7 of the norm on the 709- and
+1577-node trunks). `hodlr(P, levels, tol, granule)` bisects the index range `levels` times and
+keeps the diagonal leaves dense and every off-diagonal block as the truncated SVD
+
+    P[r, c] ~= U V^T  (U = U_svd S, its singular values folded in),  P[c, r] = V U^T  (P symmetric).
+
+The product Y = X P of the batch (rows of X: robots) is then, per level, X_c V -> U^T into Y_r and
+X_r U -> V^T into Y_c, plus the leaves' dense products: `HODLR.stacked` lays every level out for
+a grouped tile gemm (kernels/precond.py grouped_gemm_kernel), each piece zero-padded to a multiple
+of `granule` rows and columns, so that a padded tile reads neighbours' entries only against zero
+rows and adds only zeros to neighbours' outputs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ModelError
+
+
+@dataclass
+class Level:
+    """The off-diagonal pairs of one bisection level: pair p couples rows r_off[p]:+r_size[p] with
+    columns c_off[p]:+c_size[p], P[r, c] ~= U[p] V[p]^T."""
+    r_off: list = field(default_factory=list)
+    r_size: list = field(default_factory=list)
+    c_off: list = field(default_factory=list)
+    c_size: list = field(default_factory=list)
+    U: list = field(default_factory=list)
+    V: list = field(default_factory=list)
+
+
+@dataclass
+class HODLR:
+    n: int
+    granule: int
+    leaf_off: list
+    leaf_size: list
+    leaves: list
+    levels: list
+
+    def dense(self):
+        """The n x n matrix this form stands for (numpy, the factors' type)."""
+        dtype = self.leaves[0].dtype
+        Q = np.zeros((self.n, self.n), dtype=dtype)
+        for o, s, D in zip(self.leaf_off, self.leaf_size, self.leaves):
+            Q[o:o + s, o:o + s] = D
+        for lv in self.levels:
+            for ro, rs, co, cs, U, V in zip(lv.r_off, lv.r_size, lv.c_off, lv.c_size, lv.U, lv.V):
+                B = U @ V.T
+                Q[ro:ro + rs, co:co + cs] = B
+                Q[co:co + cs, ro:ro + rs] = B.T  # exactly symmetric
+        return Q
+
+    def multiply_adds(self):
+        """Multiply-adds of one product x -> P x without padding (the dense one: n^2)."""
+        total = sum(s * s for s in self.leaf_size)
+        for lv in self.levels:
+            total += sum(U.shape[1] * (rs + cs) for rs, cs, U in zip(lv.r_size, lv.c_size, lv.U))
+        return total
+
+    def max_rank(self):
+        return max([U.shape[1] for lv in self.levels for U in lv.U], default=0)
+
+    def stacked(self):
+        """The grouped gemm's operands, each a list of problems (column offset read from the input,
+        column offset written in the output) with its stacked, zero-padded right factor:
+
+        leaves: (a_col, c_col, B of shape (L leaves * S, S)), S the padded leaf size;
+        per level: restrict (X columns -> T columns: X_c V and X_r U, B = [V_p; U_p] rows) and
+        prolong (T columns -> Y columns: U^T into r, V^T into c), with T's width per level
+        2 P K (K the padded rank). Returns (leaves, [(restrict, prolong), ...], width of T)."""
+        G = self.granule
+        pad = lambda k: max(G, -(-k // G) * G)
+        dtype = self.leaves[0].dtype
+        S = pad(max(self.leaf_size))
+        D = np.zeros((len(self.leaves) * S, S), dtype=dtype)
+        for i, (s, L) in enumerate(zip(self.leaf_size, self.leaves)):
+            D[i * S:i * S + s, :s] = L
+        leaves = (list(self.leaf_off), list(self.leaf_off), D)
+        out, t_off = [], 0
+        for lv in self.levels:
+            P = len(lv.U)
+            Sl = pad(max(max(lv.r_size), max(lv.c_size)))
+            K = pad(max(U.shape[1] for U in lv.U))
+            Br = np.zeros((2 * P * Sl, K), dtype=dtype)   # restrict: [V_p; U_p]
+            Bp = np.zeros((2 * P * K, Sl), dtype=dtype)   # prolong: [U_p^T; V_p^T]
+            ra, rc, pa, pc = [], [], [], []
+            for p, (ro, rs, co, cs, U, V) in enumerate(zip(lv.r_off, lv.r_size, lv.c_off, lv.c_size, lv.U, lv.V)):
+                k = U.shape[1]
+                Br[(2 * p) * Sl:(2 * p) * Sl + cs, :k] = V
+                Br[(2 * p + 1) * Sl:(2 * p + 1) * Sl + rs, :k] = U
+                Bp[(2 * p) * K:(2 * p) * K + k, :rs] = U.T
+                Bp[(2 * p + 1) * K:(2 * p + 1) * K + k, :cs] = V.T
+                ra += [co, ro]
+                rc += [t_off + 2 * p * K, t_off + (2 * p + 1) * K]
+                pa += [t_off + 2 * p * K, t_off + (2 * p + 1) * K]
+                pc += [ro, co]
+            out.append(((ra, rc, Br, Sl, K), (pa, pc, Bp, K, Sl)))
+            t_off += 2 * P * K
+        return leaves, out, t_off
+
+
+def hodlr(P, levels=4, tol=1e-7, granule=64):
+    """The HODLR form of the symmetric matrix P (n x n numpy array): `levels` bisections of its
+    index range at multiples of `granule` (a range shorter than two granules stays one leaf),
+    each off-diagonal block truncated to the singular values above tol * ||P||_2."""
+    P = np.asarray(P)
+    n = P.shape[0]
+    if P.shape != (n, n):
+        raise ModelError(f"hodlr: P must be square; got shape {P.shape}")
+    if int(levels) < 1 or not (0.0 < float(tol) < 1.0) or int(granule) < 1:
+        raise ModelError(f"hodlr: levels >= 1, 0 < tol < 1 and granule >= 1 needed; got {levels}, {tol}, {granule}")
+    G = int(granule)
+    cut = float(tol) * np.linalg.norm(P.astype(np.float64), 2)
+    form = HODLR(n=n, granule=G, leaf_off=[], leaf_size=[], leaves=[], levels=[Level() for _ in range(int(levels))])
+
+    def split(lo, hi, depth):
+        if depth == int(levels) or hi - lo < 2 * G:
+            form.leaf_off.append(lo)
+            form.leaf_size.append(hi - lo)
+            form.leaves.append(P[lo:hi, lo:hi].copy())
+            return
+        mid = lo + max(1, int(round((hi - lo) / (2 * G)))) * G
+        U, s, Vt = np.linalg.svd(P[lo:mid, mid:hi].astype(np.float64), full_matrices=False)
+        k = max(1, int(np.sum(s > cut)))
+        lv = form.levels[depth]
+        lv.r_off.append(lo)
+        lv.r_size.append(mid - lo)
+        lv.c_off.append(mid)
+        lv.c_size.append(hi - mid)
+        lv.U.append((U[:, :k] * s[:k]).astype(P.dtype))
+        lv.V.append(Vt[:k].T.astype(P.dtype))
+        split(lo, mid, depth + 1)
+        split(mid, hi, depth + 1)
+
+    split(0, n, 0)
+    form.levels = [lv for lv in form.levels if lv.U]
+    return form
