@@ -327,6 +327,20 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default", split_
 
 
 @functools.lru_cache(maxsize=None)
+def gather_columns_kernel(scalar):
+    """dst[b, i] = src[b, index[i]] (launch dims (rows, columns)): a permutation of the columns of
+    the robots' rows, into and out of the HODLR form's DOF order."""
+
+    @wp.kernel(module="unique")
+    def gather_columns(src: wp.array2d(dtype=scalar), index: wp.array(dtype=wp.int32),
+                       dst: wp.array2d(dtype=scalar)):
+        b, i = wp.tid()
+        dst[b, i] = src[b, index[i]]
+
+    return gather_columns
+
+
+@functools.lru_cache(maxsize=None)
 def grouped_gemm_kernel(scalar, tile_m, tile_n, tile_k):
     """C[:, c_col[p] + j] += sum_k A[:, a_col[p] + k] B[p rows_per_problem + k, j] for every problem
     p: many products of column blocks of A with stacked right factors, one launch, launched with

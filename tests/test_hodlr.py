@@ -87,3 +87,29 @@ def test_fused_cg_with_the_hodlr_product_converges_like_the_dense_one(device):
     d = np.abs(q_g[-1] - q_g[0]).max()
     assert np.abs(q_h - q_g).max() <= 1e-6 * d
     assert abs(it_h - it_g) <= 0.05 * it_g + 2
+
+
+def test_axis_order_sorts_points_along_their_principal_axis():
+    rng = np.random.default_rng(1)
+    t = rng.permutation(200) / 200.0
+    direction = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+    X = t[:, None] * direction * 0.3 + 1e-5 * rng.standard_normal((200, 3))  # a thin rod, shuffled
+    from warpsoft.hodlr import axis_order
+
+    s = t[axis_order(X)]
+    assert np.all(np.diff(s) > 0) or np.all(np.diff(s) < 0)
+
+
+def test_hodlr_product_uses_the_axis_order_where_the_numbering_is_worse(device):
+    """For the beam the axis order gives the cheaper form, so the preconditioner builds it there;
+    its matrix, back in the mesh's numbering, is the rest inverse to the truncation's accuracy
+    (and test_preconditioner checks the permuted product against it)."""
+    from warpsoft.preconditioner import RotatedRestInverse
+
+    joined, _ = batch([beam(E) for E in (2e5, 3e5)])
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg")
+    P = RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="hodlr", tile=(8, 2, 4))
+    assert P.hodlr_order is not None
+    exact = RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm").dense()
+    Q = P.dense()  # in the mesh's numbering again
+    assert np.linalg.norm(Q - exact, 2) <= 10 * P.hodlr_tol * np.linalg.norm(exact, 2)

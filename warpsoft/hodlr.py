@@ -64,6 +64,14 @@ class HODLR:
             total += sum(U.shape[1] * (rs + cs) for rs, cs, U in zip(lv.r_size, lv.c_size, lv.U))
         return total
 
+    def padded_multiply_adds(self):
+        """Multiply-adds of the grouped products of `stacked()`, padding included."""
+        leaves, levels, _ = self.stacked()
+        total = len(leaves[0]) * leaves[2].shape[1] ** 2
+        for (ra, _, _, Sl, K), (pa, _, _, _, _) in levels:
+            total += len(ra) * Sl * K + len(pa) * K * Sl
+        return total
+
     def max_rank(self):
         return max([U.shape[1] for lv in self.levels for U in lv.U], default=0)
 
@@ -104,6 +112,16 @@ class HODLR:
             out.append(((ra, rc, Br, Sl, K), (pa, pc, Bp, K, Sl)))
             t_off += 2 * P * K
         return leaves, out, t_off
+
+
+def axis_order(X):
+    """Node order along the principal axis of the points X (N x 3) [m]: sorting a slender body's
+    nodes by it puts the two halves of every bisection on either side of a cross-section, where
+    A_0^{-1}'s off-diagonal blocks have low rank. Returns the permutation (node indices)."""
+    X = np.asarray(X, dtype=np.float64)
+    C = X - X.mean(axis=0)
+    axis = np.linalg.eigh(C.T @ C)[1][:, -1]
+    return np.argsort(C @ axis, kind="stable")
 
 
 def hodlr(P, levels=4, tol=1e-7, granule=64):

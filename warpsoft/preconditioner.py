@@ -47,7 +47,8 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import (cast_copy, grouped_gemm_kernel, invert_diagonal_blocks, packed_symmetric_kernel,
+from kernels.precond import (cast_copy, gather_columns_kernel, grouped_gemm_kernel, invert_diagonal_blocks,
+                             packed_symmetric_kernel,
                              precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
 
@@ -194,8 +195,10 @@ class RotatedRestInverse:
             product's multiply-adds (38 and 32 % with the 64-wide tiles' padding) for the same CG
             iterations (scripts/study_hodlr.py; a 4-robot batch of the 709-node trunk on this CPU
             took the same iterations, +-1, as the gemm product); 1e-5 already costs 6-18 times the
-            iterations. The robots' nodes must be numbered along the body (as the generated trunks
-            are) for the ranks to be low. Not yet measured on a GPU.
+            iterations. The DOFs are taken in the mesh's numbering or, where that gives the
+            cheaper form, in the order of their nodes along the rest shape's principal axis
+            (warpsoft.hodlr.axis_order; the robots' rows are then permuted into it and back around
+            the product, two launches). Not yet measured on a GPU.
         gemm_split_k: thread blocks per tile of the gemm product's output, each taking a
             contiguous part of the inner dimension and adding its partial tile by atomics
             (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops.
@@ -299,11 +302,26 @@ class RotatedRestInverse:
         """The HODLR form of A0inv and the grouped products' operands on the device."""
         from math import lcm
 
-        from .hodlr import hodlr
+        from .hodlr import axis_order, hodlr
 
         m, dev = self.model, self.model.device
         tm, tn, tk = self.tile
-        form = self.hodlr_form = hodlr(A0inv, levels=levels, tol=tol, granule=lcm(tn, tk))
+        G = lcm(tn, tk)
+        nodes = axis_order(m.X.numpy()[:self.robot_nodes])
+        dofs = (3 * nodes[:, None] + np.arange(3)).ravel()
+        form = hodlr(A0inv, levels=levels, tol=tol, granule=G)  # in the mesh's own numbering
+        form_axis = hodlr(A0inv[np.ix_(dofs, dofs)], levels=levels, tol=tol, granule=G)
+        self.hodlr_order = None  # the DOF order the form is built and multiplied in (None: the mesh's)
+        if form_axis.padded_multiply_adds() < form.padded_multiply_adds():
+            form, self.hodlr_order = form_axis, dofs
+            inverse = np.empty_like(dofs)
+            inverse[dofs] = np.arange(dofs.size)
+            B, n = self.num_robots, dofs.size
+            self.hodlr_perm = (wp.array(dofs.astype(np.int32), dtype=wp.int32, device=dev),
+                               wp.array(inverse.astype(np.int32), dtype=wp.int32, device=dev),
+                               wp.zeros((B, n), dtype=pscalar, device=dev), wp.zeros((B, n), dtype=pscalar, device=dev),
+                               gather_columns_kernel(pscalar))
+        self.hodlr_form = form
         self.hodlr_levels, self.hodlr_tol = len(form.levels), float(tol)
         leaves, levels_, t_width = form.stacked()
         i32 = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=wp.int32, device=dev)
@@ -341,7 +359,11 @@ class RotatedRestInverse:
     def dense(self):
         """A_0^{-1} as stored (n x n numpy array, the storage type), whichever the product's layout."""
         if self.product == "hodlr":
-            return self.hodlr_form.dense()
+            Q = self.hodlr_form.dense()
+            if self.hodlr_order is None:
+                return Q
+            inverse = np.argsort(self.hodlr_order)
+            return Q[np.ix_(inverse, inverse)]
         P = self.P.numpy()
         if self.product != "packed":
             return P
@@ -383,6 +405,10 @@ class RotatedRestInverse:
                 x, y, to_storage, to_state = self.gemm_cast
                 wp.launch(cast_copy, x.size, device=m.device, inputs=list(to_storage))
             if self.product == "hodlr":  # every piece adds into y (and T) by tile atomics
+                xo, yo = x, y
+                if self.hodlr_order is not None:  # into the form's DOF order and back
+                    order, inverse, x, y, gather = self.hodlr_perm
+                    wp.launch(gather, x.shape, device=m.device, inputs=[xo, order, x])
                 y.zero_()
                 self.hodlr_T.zero_()
                 io = dict(x=x, y=y, T=self.hodlr_T)
@@ -390,6 +416,9 @@ class RotatedRestInverse:
                     wp.launch_tiled(self.gemm, dim=[-(-self.num_robots // tm), width // tn, a_col.shape[0]],
                                     block_dim=self.block_dim, device=m.device,
                                     inputs=[io[src], a_col, B, rows, rows // tk, io[dst], c_col])
+                if self.hodlr_order is not None:
+                    wp.launch(gather, y.shape, device=m.device, inputs=[y, inverse, yo])
+                    y = yo
             else:
                 dims = [-(-self.num_robots // tm), -(-n // tn)]
                 if self.split_k > 1:  # the partial tiles are added into y
