@@ -25,8 +25,9 @@ def test_semiseparable_matrix_has_rank_one_blocks_and_is_reproduced(n, levels, g
     np.testing.assert_allclose(form.dense(), P, atol=1e-12 * np.abs(P).max())
     assert sum(form.leaf_size) == n and form.leaf_off[0] == 0
     assert all(o % granule == 0 for o in form.leaf_off)
-    # multiply-adds: the leaves' squares plus (rows + columns) per rank-1 block
-    expect = sum(s * s for s in form.leaf_size) + sum(rs + cs for lv in form.levels for rs, cs in zip(lv.r_size, lv.c_size))
+    # multiply-adds: the leaves' squares plus (rows + columns) for each of a pair's two rank-1 blocks
+    expect = sum(s * s for s in form.leaf_size) + sum(2 * (rs + cs) for lv in form.levels
+                                                        for rs, cs in zip(lv.r_size, lv.c_size))
     assert form.multiply_adds() == expect < n * n
 
 

@@ -58,10 +58,11 @@ class HODLR:
         return Q
 
     def multiply_adds(self):
-        """Multiply-adds of one product x -> P x without padding (the dense one: n^2)."""
+        """Multiply-adds of one product x -> P x without padding (the dense one: n^2): the leaves'
+        squares, and per pair both of its blocks, U (V^T x_c) and V (U^T x_r)."""
         total = sum(s * s for s in self.leaf_size)
         for lv in self.levels:
-            total += sum(U.shape[1] * (rs + cs) for rs, cs, U in zip(lv.r_size, lv.c_size, lv.U))
+            total += sum(2 * U.shape[1] * (rs + cs) for rs, cs, U in zip(lv.r_size, lv.c_size, lv.U))
         return total
 
     def padded_multiply_adds(self):

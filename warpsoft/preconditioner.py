@@ -191,8 +191,8 @@ class RotatedRestInverse:
             `hodlr_levels` bisections of the DOFs, off-diagonal blocks truncated at `hodlr_tol`
             times its norm), its pieces multiplied over the robots by grouped tile products with
             the gemm product's tile and threads (each piece padded to multiples of the tile). On
-            the 709- and 1577-node trunks 3 levels at 1e-7 take 18 and 17 % of the dense
-            product's multiply-adds (38 and 32 % with the 64-wide tiles' padding) for the same CG
+            the 709- and 1577-node trunks 3 levels at 1e-7 take 23 and 21 % of the dense
+            product's multiply-adds (38 and 29 % with the 64-wide tiles' padding) for the same CG
             iterations (scripts/study_hodlr.py; a 4-robot batch of the 709-node trunk on this CPU
             took the same iterations, +-1, as the gemm product); 1e-5 already costs 6-18 times the
             iterations. The DOFs are taken in the mesh's numbering or, where that gives the
