@@ -21,7 +21,8 @@ With `--batch B` the same is done for B copies of the trunk as one block-diagona
 (warpsoft.batch, tensions uniform in [0, 0.1] N per cable) with the batch's dense product
 (`--batch-product`, "gemm" by default: the tiled matrix-matrix product over the robots), so
 that the batch's iteration is split into its vector kernels, its dense product and its sparse
-matrix product (the packed variants are one robot's and are skipped).
+matrix product (the packed variants are one robot's and are skipped); the products of
+`--compare-products` (the dense gemm and the HODLR form's) are also timed alone, side by side.
 
     python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache .gpu/eq
     python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache .gpu/eq --size 700 --batch 1024
@@ -105,6 +106,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1, help="robots in the batch (1: one robot, packed product)")
     ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv", "hodlr"],
                     help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
+    ap.add_argument("--compare-products", nargs="*", default=["gemm", "hodlr"], choices=["gemm", "hodlr"],
+                    help="with --batch: also time these products alone (the inverse in the state's type)")
     ap.add_argument("--initial-guess", default="auto")
     ap.add_argument("--assembly", nargs="*", default=["atomic", "gather"], choices=["atomic", "gather"],
                     help="the step matrix's summations timed (ImplicitEuler assembly)")
@@ -164,6 +167,13 @@ def main(argv=None):
     it_us = per_launch_us(lambda: cg.iteration(x), dev, a.reps)
     if a.batch > 1:
         row(f"dense product ({P0.product})", "the solver's", per_launch_us(cg._precondition, dev, a.reps))
+        for product in a.compare_products:  # the batch's products side by side, on their own buffers
+            P = RotatedRestInverse(s, sim.dt, storage=a.dtype, product=product)
+            form = "" if product != "hodlr" else (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, padded "
+                                                  f"{P.hodlr_form.padded_multiply_adds() / (3 * P.robot_nodes) ** 2:.2f} "
+                                                  f"n^2 multiply-adds")
+            row(f"dense product ({product})", f"{P.storage}{form}",
+                per_launch_us(lambda: P.fused_product(cg.S, cg.F, a.tol ** 2), dev, a.reps))
     row("iteration (the solver's own)", f"{cg.matvec}, {cg.block_dim} threads per block", it_us)
     row("outside the CG iterations", "step - iterations x iteration", step_us - its * it_us)
     # the step's parts outside the CG, last: they overwrite the solver's matrix and guess history
