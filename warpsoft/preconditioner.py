@@ -175,12 +175,15 @@ class RotatedRestInverse:
             square, and each is read once for both of its products: half the bytes), "gemm" (a tiled
             matrix-matrix product P [x_1 ... x_B], one load of a tile serving `tile[1]` robots
             from shared memory, in the storage type: where it is not the state's, the robots' rows
-            are converted to it and back around the product, two launches), or "auto" (gemm for
+            are converted to it and back around the product, two launches), "hodlr" (the same
+            layout and conversions, over A_0^{-1}'s HODLR form: `hodlr_levels`, `hodlr_tol` below;
+            not taken by "auto" until measured on a GPU) or "auto" (gemm for
             batches of at least `gemm_min_robots` robots where the state and storage types are
             equal, packed for one robot, gemv otherwise: the fastest of each case on an H100,
             BENCHMARKS.md).
         tile: (robots, DOFs, inner) of one thread block's tile in the gemm product
-            [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric).
+            [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric), and of the hodlr product's
+            grouped products (its pieces padded to multiples of the DOFs and inner sizes).
         packed_block: the block size of the packed product (its threads per block).
         packed_stage_x: the packed product also stages its two x segments in shared memory and
             unrolls its loops (kernels/precond.py packed_symmetric_kernel stage_x).
