@@ -287,7 +287,8 @@ def test_gemm_product_converts_other_storage_types_and_auto_picks_it_for_large_b
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm").gemm_cast is None
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=3).product == "gemm"
     assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=4).product == "gemv"
-    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=1).product == "gemv"
+    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=3).product == "gemm"
+    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=4).product == "gemv"
     for split in (0, 9):  # the beam's 243 DOFs per robot make 8 inner tiles of 32
         with pytest.raises(ModelError, match="gemm_split_k must be between 1 and the product's 8 inner tiles"):
             RotatedRestInverse(sim.solver, sim.dt, product="gemm", gemm_split_k=split)

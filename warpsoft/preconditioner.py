@@ -178,9 +178,10 @@ class RotatedRestInverse:
             are converted to it and back around the product, two launches), "hodlr" (the same
             layout and conversions, over A_0^{-1}'s HODLR form: `hodlr_levels`, `hodlr_tol` below;
             not taken by "auto" until measured on a GPU) or "auto" (gemm for
-            batches of at least `gemm_min_robots` robots where the state and storage types are
-            equal, packed for one robot, gemv otherwise: the fastest of each case on an H100,
-            BENCHMARKS.md).
+            batches of at least `gemm_min_robots` robots, in either storage type, packed for one
+            robot, gemv otherwise: the fastest of each case on an H100, BENCHMARKS.md; for a
+            1024-robot float64 batch gemm with the float64 inverse beat gemv by 1.41x in session
+            4, and gemm with the float32 inverse beat it in float64 by 1.12x in session 7).
         tile: (robots, DOFs, inner) of one thread block's tile in the gemm product
             [R^T x_1 ... R^T x_B]^T A_0^{-1} (A_0^{-1} is symmetric), and of the hodlr product's
             grouped products (its pieces padded to multiples of the DOFs and inner sizes).
@@ -225,7 +226,7 @@ class RotatedRestInverse:
             raise ModelError(f"dense product must be one of {DENSE_PRODUCTS}; got {product!r}")
         same_type = pscalar == m.scalar
         if product == "auto":
-            if same_type and self.num_robots >= int(gemm_min_robots):
+            if self.num_robots >= int(gemm_min_robots):
                 product = "gemm"
             else:
                 product = "packed" if self.num_robots == 1 else "gemv"
