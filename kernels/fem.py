@@ -108,6 +108,18 @@ def fem_kernels(scalar):
         gk = shape_gradient(B, k)
         return V * (m * wp.dot(gj, gk) * wp.identity(3, scalar) + m * wp.outer(gk, gj) + l * wp.outer(gj, gk))
 
+    @wp.func
+    def touches_fixed(r: int, c: int, fixed: wp.array(dtype=wp.int32)):
+        # whether block (r, c) lies in the row or column of a fixed node
+        return fixed[r] != 0 or fixed[c] != 0
+
+    @wp.func
+    def fixed_block(r: int, c: int):
+        # such a block of the step matrix: identity on the diagonal, zero elsewhere (dv = 0 there)
+        if r == c:
+            return wp.identity(3, scalar)
+        return mat33()
+
     @wp.kernel(module="unique")
     def corotated_forces(
         x: wp.array(dtype=vec3),
@@ -192,11 +204,8 @@ def fem_kernels(scalar):
             acc = acc + k_scale * (R * rest_block(Bm[e], vol[e], mu[e], lam[e], j, jk - 4 * j) * wp.transpose(R))
         r = block_row[b]
         col = block_col[b]
-        if fixed[r] != 0 or fixed[col] != 0:
-            if r == col:
-                acc = wp.identity(3, scalar)
-            else:
-                acc = mat33()
+        if touches_fixed(r, col, fixed):
+            acc = fixed_block(r, col)
         blocks[b] = acc
 
     @wp.kernel(module="unique")
@@ -263,11 +272,8 @@ def fem_kernels(scalar):
         b = wp.tid()
         r = block_row[b]
         c = block_col[b]
-        if fixed[r] != 0 or fixed[c] != 0:
-            if r == c:
-                blocks[b] = wp.identity(3, scalar)
-            else:
-                blocks[b] = mat33()
+        if touches_fixed(r, c, fixed):
+            blocks[b] = fixed_block(r, c)
 
     @wp.kernel(module="unique")
     def lumped_mass_times(mass: wp.array(dtype=scalar), v: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):

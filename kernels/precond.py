@@ -271,6 +271,33 @@ def _packed_grouped_kernel(scalar, pscalar, RB, T, W):
 
 
 @functools.lru_cache(maxsize=None)
+def tile_product_func(scalar, tile_m, tile_n, tile_k, precision="default"):
+    """tile_product(A, B, a_row, a_col, b_row, b_col, k_tiles): the (tile_m x tile_n) tile
+    sum_k A[a_row:+tile_m, a_col + k:+tile_k] B[b_row + k:+tile_k, b_col:+tile_n] over k_tiles
+    inner tiles (k stepping by tile_k), loads past the arrays' ends reading zeros; the inner loop
+    of the tile gemm and grouped gemm kernels. precision: wp.tile_matmul's "default" or "tf32"."""
+    TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
+    if precision not in ("default", "tf32"):
+        raise ValueError(f"tile gemm precision must be 'default' or 'tf32'; got {precision!r}")
+    TF32 = precision == "tf32"
+
+    @wp.func
+    def tile_product(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), a_row: int, a_col: int, b_row: int,
+                     b_col: int, k_tiles: int):
+        acc = wp.tile_zeros(shape=(TM, TN), dtype=scalar)
+        for k in range(k_tiles):
+            a = wp.tile_load(A, shape=(TM, TK), offset=(a_row, a_col + k * TK))
+            b = wp.tile_load(B, shape=(TK, TN), offset=(b_row + k * TK, b_col))
+            if wp.static(TF32):  # the argument must be a literal
+                wp.tile_matmul(a, b, acc, precision="tf32")
+            else:
+                wp.tile_matmul(a, b, acc)
+        return acc
+
+    return tile_product
+
+
+@functools.lru_cache(maxsize=None)
 def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default", split_k=1):
     """C = A B for dense row-major A (M x K) and B (K x N) of type `scalar`, one thread block per
     (tile_m x tile_n) tile of C, launched with wp.launch_tiled over (ceil(M/tile_m),
@@ -291,36 +318,23 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default", split_
         preconditioner uses "default"; "tf32" is here for scripts/bench_gemm.py, which found it no
         faster on an H100 with these tiles (BENCHMARKS.md: the product is bound by its tile loads)."""
     TM, TN, TK, SK = int(tile_m), int(tile_n), int(tile_k), int(split_k)
-    if precision not in ("default", "tf32"):
-        raise ValueError(f"tile gemm precision must be 'default' or 'tf32'; got {precision!r}")
     if SK < 1:
         raise ValueError(f"tile gemm split_k must be >= 1; got {split_k}")
-    TF32 = precision == "tf32"
-
-    @wp.func
-    def tile_range(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), i: int, j: int, k0: int, k1: int):
-        acc = wp.tile_zeros(shape=(TM, TN), dtype=scalar)
-        for k in range(k0, k1):
-            a = wp.tile_load(A, shape=(TM, TK), offset=(i * TM, k * TK))
-            b = wp.tile_load(B, shape=(TK, TN), offset=(k * TK, j * TN))
-            if wp.static(TF32):  # the argument must be a literal
-                wp.tile_matmul(a, b, acc, precision="tf32")
-            else:
-                wp.tile_matmul(a, b, acc)
-        return acc
+    tile_product = tile_product_func(scalar, TM, TN, TK, precision)
 
     if SK == 1:
         @wp.kernel(module="unique")
         def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
                       C: wp.array2d(dtype=scalar)):
             i, j = wp.tid()
-            wp.tile_store(C, tile_range(A, B, i, j, 0, k_tiles), offset=(i * TM, j * TN))
+            wp.tile_store(C, tile_product(A, B, i * TM, 0, 0, j * TN, k_tiles), offset=(i * TM, j * TN))
     else:
         @wp.kernel(module="unique")
         def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
                       C: wp.array2d(dtype=scalar)):
             i, j, s = wp.tid()
-            acc = tile_range(A, B, i, j, (s * k_tiles) // SK, ((s + 1) * k_tiles) // SK)
+            k0 = (s * k_tiles) // SK
+            acc = tile_product(A, B, i * TM, k0 * TK, k0 * TK, j * TN, ((s + 1) * k_tiles) // SK - k0)
             wp.tile_atomic_add(C, acc, offset=(i * TM, j * TN))
 
     return tile_gemm
@@ -349,18 +363,15 @@ def grouped_gemm_kernel(scalar, tile_m, tile_n, tile_k):
     atomics (C must be zeroed first), so a padded right factor (zero rows past its block's columns,
     zero columns past its outputs) reads its neighbours' entries of A only against zeros and adds
     only zeros to its neighbours' entries of C. The HODLR rest inverse's product (warpsoft.hodlr)."""
-    TM, TN, TK = int(tile_m), int(tile_n), int(tile_k)
+    TM, TN = int(tile_m), int(tile_n)
+    tile_product = tile_product_func(scalar, tile_m, tile_n, tile_k)
 
     @wp.kernel(module="unique")
     def grouped_gemm(A: wp.array2d(dtype=scalar), a_col: wp.array(dtype=wp.int32), B: wp.array2d(dtype=scalar),
                      rows_per_problem: int, k_tiles: int, C: wp.array2d(dtype=scalar),
                      c_col: wp.array(dtype=wp.int32)):
         i, j, p = wp.tid()
-        acc = wp.tile_zeros(shape=(TM, TN), dtype=scalar)
-        for k in range(k_tiles):
-            a = wp.tile_load(A, shape=(TM, TK), offset=(i * TM, a_col[p] + k * TK))
-            b = wp.tile_load(B, shape=(TK, TN), offset=(p * rows_per_problem + k * TK, j * TN))
-            wp.tile_matmul(a, b, acc)
+        acc = tile_product(A, B, i * TM, a_col[p], p * rows_per_problem, j * TN, k_tiles)
         wp.tile_atomic_add(C, acc, offset=(i * TM, c_col[p] + j * TN))
 
     return grouped_gemm
