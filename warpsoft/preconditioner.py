@@ -198,8 +198,8 @@ class RotatedRestInverse:
             the 709- and 1577-node trunks 3 levels at 1e-7 take 23 and 21 % of the dense
             product's multiply-adds (38 and 29 % with the 64-wide tiles' padding) for the same CG
             iterations (scripts/study_hodlr.py; a 4-robot batch of the 709-node trunk on this CPU
-            took the same iterations, +-1, as the gemm product); 1e-5 already costs 6-18 times the
-            iterations. The DOFs are taken in the mesh's numbering or, where that gives the
+            took the same iterations, +-1, as the gemm product); 1e-5 already costs 6-16 times the
+            iterations at four levels. The DOFs are taken in the mesh's numbering or, where that gives the
             cheaper form, in the order of their nodes along the rest shape's principal axis
             (warpsoft.hodlr.axis_order; the robots' rows are then permuted into it and back around
             the product, two launches). Not yet measured on a GPU.
@@ -258,11 +258,11 @@ class RotatedRestInverse:
             self.packed = packed_symmetric_kernel(m.scalar, pscalar, RB, T, self.packed_stage_x, self.packed_group)
             rows = nb * T
         elif product == "hodlr":
-            rows = n  # self.P: the HODLR leaves, set by _build_hodlr
+            self._build_hodlr(A0inv, pscalar, tuple(int(t) for t in tile), hodlr_levels, hodlr_tol)
+            rows = n
         else:
             self.P = wp.array(A0inv, dtype=pscalar, device=m.device)
             rows = n
-        A0inv_host = A0inv if product == "hodlr" else None
         del A0inv
         N, dev = m.num_nodes, m.device
         self.rotations = NodalRotations(solver)
@@ -276,10 +276,8 @@ class RotatedRestInverse:
             if self.split_k < 1 or self.split_k > -(-n // self.tile[2]):
                 raise ModelError(f"gemm_split_k must be between 1 and the product's {-(-n // self.tile[2])} inner "
                                  f"tiles (n = {n} DOFs per robot, tile {self.tile}); got {gemm_split_k}")
-            if product == "gemm":
+            if product == "gemm":  # hodlr: its grouped kernel, from _build_hodlr
                 self.gemm = tile_gemm_kernel(pscalar, *self.tile, split_k=self.split_k)
-            else:
-                self._build_hodlr(A0inv_host, pscalar, hodlr_levels, hodlr_tol)
             self.gemm_in = wp.zeros(N, dtype=m.vec3, device=dev)
             self.gemm_rows = self.gemm_in.view(m.scalar).reshape((self.num_robots, n))
             self.t2_rows = self.t2.view(m.scalar).reshape((self.num_robots, n))
@@ -302,14 +300,14 @@ class RotatedRestInverse:
         n3 = 3 * N
         self.operator = wla.LinearOperator((n3, n3), m.mat33, dev, self._matvec)
 
-    def _build_hodlr(self, A0inv, pscalar, levels, tol):
-        """The HODLR form of A0inv and the grouped products' operands on the device."""
+    def _build_hodlr(self, A0inv, pscalar, tile, levels, tol):
+        """The HODLR form of A0inv, for grouped products in `tile`s, and their operands on the device."""
         from math import lcm
 
         from .hodlr import axis_order, hodlr
 
         m, dev = self.model, self.model.device
-        tm, tn, tk = self.tile
+        tm, tn, tk = tile
         G = lcm(tn, tk)
         nodes = axis_order(m.X.numpy()[:self.robot_nodes])
         dofs = (3 * nodes[:, None] + np.arange(3)).ravel()
@@ -318,11 +316,9 @@ class RotatedRestInverse:
         self.hodlr_order = None  # the DOF order the form is built and multiplied in (None: the mesh's)
         if form_axis.padded_multiply_adds() < form.padded_multiply_adds():
             form, self.hodlr_order = form_axis, dofs
-            inverse = np.empty_like(dofs)
-            inverse[dofs] = np.arange(dofs.size)
             B, n = self.num_robots, dofs.size
             self.hodlr_perm = (wp.array(dofs.astype(np.int32), dtype=wp.int32, device=dev),
-                               wp.array(inverse.astype(np.int32), dtype=wp.int32, device=dev),
+                               wp.array(np.argsort(dofs).astype(np.int32), dtype=wp.int32, device=dev),
                                wp.zeros((B, n), dtype=pscalar, device=dev), wp.zeros((B, n), dtype=pscalar, device=dev),
                                gather_columns_kernel(pscalar))
         self.hodlr_form = form
