@@ -116,6 +116,21 @@ def equilibrium_positions(robot, key, cache_dir):
     return q
 
 
+def pulled_step_system(key, steps, tension, cache_dir=None, **sim_options):
+    """(simulator, A, b): the step system A dv = b (scipy CSR, float64) of the trunk `key` after
+    `steps` steps from its static equilibrium under `tension` [N] per cable, assembled for the next
+    step (ImplicitEuler.assemble)."""
+    robot = robot_for(key)
+    q = equilibrium_positions(robot, key, cache_dir)
+    sim = ws.Simulator(robot, dt=0.01, initial_positions=q, **sim_options)
+    u = np.full(robot.num_cables, tension)
+    for _ in range(steps):
+        sim.step(u)
+    s, st = sim.solver, sim.state
+    s.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=True)
+    return sim, s._scipy_matrix().tocsr(), s.rhs.numpy().astype(np.float64).ravel()
+
+
 def robot_for(key):
     res = RESOLUTIONS[key]
     if res is None:

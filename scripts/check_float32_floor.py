@@ -23,9 +23,7 @@ import argparse
 import numpy as np
 import scipy.sparse.linalg as spla
 
-import warpsoft as ws
-
-from bench_gpu import equilibrium_positions, robot_for
+from bench_gpu import pulled_step_system
 
 
 def main(argv=None):
@@ -39,16 +37,8 @@ def main(argv=None):
           "| the same, A, b and product in float32 |")
     print("| --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
-        robot = robot_for(key)
-        q = equilibrium_positions(robot, key, a.equilibrium_cache)
-        sim = ws.Simulator(robot, dt=0.01, linear_solver="scipy-direct", initial_positions=q)
-        u = np.full(robot.num_cables, a.tension)
-        for _ in range(a.steps):
-            sim.step(u)
-        s, st = sim.solver, sim.state
-        s.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=True)  # the next step's system
-        A = s._scipy_matrix().tocsr()
-        b = s.rhs.numpy().astype(np.float64).ravel()
+        sim, A, b = pulled_step_system(key, a.steps, a.tension, a.equilibrium_cache, linear_solver="scipy-direct")
+        robot = sim.robot
         x = spla.spsolve(A.tocsc(), b)
         nb = np.linalg.norm(b)
         x32 = x.astype(np.float32)

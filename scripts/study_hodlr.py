@@ -4,12 +4,12 @@ The rotated rest inverse's product costs a batch 2 n^2 flops per robot and CG it
 a 1024-robot step on a GPU (BENCHMARKS.md, session 7). The generated trunks number their nodes
 along the trunk's axis, and A_0^{-1} couples the two halves of a slender body through a thin
 cross-section, so its off-diagonal blocks are numerically of low rank. This script builds the
-HODLR form of A_0^{-1} (the DOFs bisected `--levels` times in their order, every off-diagonal
-block replaced by its truncated SVD at `--tol` times ||A_0^{-1}||_2), counts the multiply-adds
-of its product against the dense one's n^2, and runs the preconditioned CG (numpy, the textbook
-recurrences) on a step's system of the bent trunk with R P R^T for P exact, rounded to float32,
-and each HODLR form, from a zero guess to the relative tolerance `--cg-tol`: the iterations a
-compressed inverse would cost.
+HODLR form of A_0^{-1} (warpsoft.hodlr with granule 1: the DOFs bisected `--levels` times in
+their order, every off-diagonal block replaced by its truncated SVD at `--tol` times
+||A_0^{-1}||_2), counts the multiply-adds of its product (unpadded) against the dense one's
+n^2, and runs the preconditioned CG (numpy, the textbook recurrences) on a step's system of the
+bent trunk with R P R^T for P exact, rounded to float32, and each HODLR form, from a zero guess
+to the relative tolerance `--cg-tol`: the iterations a compressed inverse would cost.
 
     python scripts/study_hodlr.py [--size 700] [--levels 1 2 3 4] [--tol 1e-4 1e-6 1e-8]
 """
@@ -20,38 +20,9 @@ import argparse
 import numpy as np
 import scipy.sparse as sp
 
-import warpsoft as ws
-from warpsoft.preconditioner import RotatedRestInverse
+from warpsoft.hodlr import hodlr
 
-from bench_gpu import equilibrium_positions, robot_for
-
-
-def hodlr(P, levels, tol):
-    """(the HODLR reconstruction of P, multiply-adds of its product, largest rank) for `levels`
-    bisections of P's index range, off-diagonal blocks truncated at tol * ||P||_2."""
-    n = P.shape[0]
-    cut = tol * np.linalg.norm(P, 2)
-    Q = np.zeros_like(P)
-    madds, kmax = 0, 0
-
-    def split(lo, hi, level):
-        nonlocal madds, kmax
-        if level == 0 or hi - lo < 8:
-            Q[lo:hi, lo:hi] = P[lo:hi, lo:hi]
-            madds += (hi - lo) ** 2
-            return
-        mid = (lo + hi) // 2
-        for (r0, r1), (c0, c1) in (((lo, mid), (mid, hi)), ((mid, hi), (lo, mid))):
-            U, s, Vt = np.linalg.svd(P[r0:r1, c0:c1], full_matrices=False)
-            k = int(np.sum(s > cut))
-            Q[r0:r1, c0:c1] = (U[:, :k] * s[:k]) @ Vt[:k]
-            madds += k * ((r1 - r0) + (c1 - c0))
-            kmax = max(kmax, k)
-        split(lo, mid, level - 1)
-        split(mid, hi, level - 1)
-
-    split(0, n, levels)
-    return Q, madds, kmax
+from bench_gpu import pulled_step_system
 
 
 def pcg_iterations(A, b, apply_M, tol, cap=2000):
@@ -85,17 +56,9 @@ def main(argv=None):
     ap.add_argument("--cg-tol", type=float, default=1e-6)
     ap.add_argument("--equilibrium-cache", default=None)
     a = ap.parse_args(argv)
-    robot = robot_for(a.size)
-    q = equilibrium_positions(robot, a.size, a.equilibrium_cache)
-    sim = ws.Simulator(robot, dt=0.01, linear_solver="fused-cg", preconditioner_storage="float64", tol=1e-10,
-                       initial_positions=q)
-    u = np.full(robot.num_cables, a.tension)
-    for _ in range(a.steps):
-        sim.step(u)
-    s, st = sim.solver, sim.state
-    s.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=True)  # the next step's system
-    A = s._scipy_matrix().tocsr()
-    b = s.rhs.numpy().astype(np.float64).ravel()
+    sim, A, b = pulled_step_system(a.size, a.steps, a.tension, a.equilibrium_cache, linear_solver="fused-cg",
+                                   preconditioner_storage="float64", tol=1e-10)
+    robot, s = sim.robot, sim.solver
     R = sp.block_diag(list(s.preconditioner.R.numpy().astype(np.float64)), format="csr")
     P = s.preconditioner.dense().astype(np.float64)
     n = P.shape[0]
@@ -113,8 +76,8 @@ def main(argv=None):
     row("dense, rounded to float32", "-", "-", "-", n * n, P.astype(np.float32).astype(np.float64))
     for levels in a.levels:
         for tol in a.tol:
-            Q, madds, kmax = hodlr(P, levels, tol)
-            row("HODLR", levels, f"{tol:g}", kmax, madds, Q)
+            form = hodlr(P, levels=levels, tol=tol, granule=1)  # exact bisections, no tile padding
+            row("HODLR", levels, f"{tol:g}", form.max_rank(), form.multiply_adds(), form.dense())
 
 
 if __name__ == "__main__":
