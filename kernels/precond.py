@@ -16,6 +16,7 @@ the product is a tiled matrix-matrix product over the robots' right-hand sides i
 import functools
 from typing import Any
 
+import numpy as np
 import warp as wp
 
 from kernels.cg import group_robot_step_func, robot_step_func
@@ -356,25 +357,48 @@ def gather_columns_kernel(scalar):
 
 @functools.lru_cache(maxsize=None)
 def grouped_gemm_kernel(scalar, tile_m, tile_n, tile_k):
-    """C[:, c_col[p] + j] += sum_k A[:, a_col[p] + k] B[p rows_per_problem + k, j] for every problem
-    p: many products of column blocks of A with stacked right factors, one launch, launched with
-    wp.launch_tiled over (ceil(M/tile_m), N/tile_n, problems) where N is the problems' (padded)
-    output width and k_tiles = rows_per_problem / tile_k. Partial tiles are summed into C by tile
-    atomics (C must be zeroed first), so a padded right factor (zero rows past its block's columns,
-    zero columns past its outputs) reads its neighbours' entries of A only against zeros and adds
-    only zeros to its neighbours' entries of C. The HODLR rest inverse's product (warpsoft.hodlr)."""
+    """C[:, c_col[p] + j] += sum_k A[:, a_col[p] + k] B[b_row[p] + k, j] (k < k_tiles[p] tile_k) for
+    every problem p: many products of column blocks of A with stacked right factors, one launch,
+    launched with wp.launch_tiled over (ceil(M/tile_m), N/tile_n, problems) where N is the problems'
+    (padded) output width. Partial tiles are summed into C by tile atomics (C must be zeroed
+    first), so a padded right factor (zero rows past its block's columns, zero columns past its
+    outputs) reads its neighbours' entries of A only against zeros and adds only zeros to its
+    neighbours' entries of C, and one product may be split over several problems, each a
+    contiguous part of its inner dimension (grouped_problems). The HODLR rest inverse's product
+    (warpsoft.hodlr)."""
     TM, TN = int(tile_m), int(tile_n)
     tile_product = tile_product_func(scalar, tile_m, tile_n, tile_k)
 
     @wp.kernel(module="unique")
     def grouped_gemm(A: wp.array2d(dtype=scalar), a_col: wp.array(dtype=wp.int32), B: wp.array2d(dtype=scalar),
-                     rows_per_problem: int, k_tiles: int, C: wp.array2d(dtype=scalar),
-                     c_col: wp.array(dtype=wp.int32)):
+                     b_row: wp.array(dtype=wp.int32), k_tiles: wp.array(dtype=wp.int32),
+                     C: wp.array2d(dtype=scalar), c_col: wp.array(dtype=wp.int32)):
         i, j, p = wp.tid()
-        acc = tile_product(A, B, i * TM, a_col[p], p * rows_per_problem, j * TN, k_tiles)
+        acc = tile_product(A, B, i * TM, a_col[p], b_row[p], j * TN, k_tiles[p])
         wp.tile_atomic_add(C, acc, offset=(i * TM, c_col[p] + j * TN))
 
     return grouped_gemm
+
+
+def grouped_problems(a_col, c_col, rows_per_problem, tile_k, max_k_tiles=None):
+    """The grouped gemm's problems (a_col, b_row, k_tiles, c_col), int32 arrays, for products whose
+    right factors are stacked `rows_per_problem` rows apart (a multiple of `tile_k`): problem p of
+    the input reads A's columns a_col[p]: and B's rows p rows_per_problem: and adds into C's columns
+    c_col[p]:. With `max_k_tiles` each is split into the fewest near-equal parts of at most that
+    many inner tiles (contiguous ranges of its inner dimension, their partial tiles summed by the
+    kernel's atomics): more thread blocks, each with a shorter chain of tile loads, for the same
+    multiply-adds. None or 0: no split."""
+    if rows_per_problem % tile_k:
+        raise ValueError(f"grouped gemm: {rows_per_problem} rows per problem is not a multiple of tile_k = {tile_k}")
+    total = rows_per_problem // tile_k
+    parts = 1 if not max_k_tiles else -(-total // int(max_k_tiles))
+    bounds = [round(i * total / parts) for i in range(parts + 1)]  # near-equal, in whole tiles
+    out = ([], [], [], [])
+    for p, (a, c) in enumerate(zip(a_col, c_col)):
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            for lst, v in zip(out, (a + lo * tile_k, p * rows_per_problem + lo * tile_k, hi - lo, c)):
+                lst.append(v)
+    return tuple(np.asarray(v, dtype=np.int32) for v in out)
 
 
 @functools.lru_cache(maxsize=None)

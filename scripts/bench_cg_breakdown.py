@@ -108,6 +108,8 @@ def main(argv=None):
                     help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
     ap.add_argument("--compare-products", nargs="*", default=["gemm", "hodlr"], choices=["gemm", "hodlr"],
                     help="with --batch: also time these products alone (the inverse in the state's type)")
+    ap.add_argument("--hodlr-max-k-tiles", type=int, nargs="*", default=[8, 0],
+                    help="the hodlr products compared (RotatedRestInverse hodlr_max_k_tiles; 0: no split)")
     ap.add_argument("--initial-guess", default="auto")
     ap.add_argument("--assembly", nargs="*", default=["atomic", "gather"], choices=["atomic", "gather"],
                     help="the step matrix's summations timed (ImplicitEuler assembly)")
@@ -167,11 +169,13 @@ def main(argv=None):
     it_us = per_launch_us(lambda: cg.iteration(x), dev, a.reps)
     if a.batch > 1:
         row(f"dense product ({P0.product})", "the solver's", per_launch_us(cg._precondition, dev, a.reps))
-        for product in a.compare_products:  # the batch's products side by side, on their own buffers
-            P = RotatedRestInverse(s, sim.dt, storage=a.dtype, product=product)
+        compared = [(p, k) for p in a.compare_products for k in (a.hodlr_max_k_tiles if p == "hodlr" else [None])]
+        for product, k in compared:  # the batch's products side by side, on their own buffers
+            opts = {} if k is None else dict(hodlr_max_k_tiles=k)
+            P = RotatedRestInverse(s, sim.dt, storage=a.dtype, product=product, **opts)
             form = "" if product != "hodlr" else (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, padded "
                                                   f"{P.hodlr_form.padded_multiply_adds() / (3 * P.robot_nodes) ** 2:.2f} "
-                                                  f"n^2 multiply-adds")
+                                                  f"n^2 multiply-adds, <= {k or 'all'} k-tiles per block")
             row(f"dense product ({product})", f"{P.storage}{form}",
                 per_launch_us(lambda: P.fused_product(cg.S, cg.F, a.tol ** 2), dev, a.reps))
     row("iteration (the solver's own)", f"{cg.matvec}, {cg.block_dim} threads per block", it_us)

@@ -141,17 +141,22 @@ def robot_for(key):
 
 
 def gemm_options(specs, dtype):
-    """(storage, RotatedRestInverse options: tile, block_dim, gemm_split_k) of each
-    "MxNxK:threads[:storage][:kS]" in `specs`; the storage defaults to the state's `dtype`, the
-    split of the inner dimension (kS: S thread blocks per output tile) to 1."""
+    """(storage, RotatedRestInverse options: tile, block_dim, gemm_split_k, hodlr_max_k_tiles) of
+    each "MxNxK:threads[:storage][:kS][:hT]" in `specs`; the storage defaults to the state's
+    `dtype`, the split of the inner dimension (kS: S thread blocks per output tile) to 1; hT: the
+    hodlr product's most inner tiles per thread block (RotatedRestInverse hodlr_max_k_tiles; the
+    spec then serves the hodlr product only)."""
     out = []
     for spec in specs:
         tile, threads, *rest = spec.split(":")
         split = [int(r[1:]) for r in rest if r.startswith("k")]
-        storage = [r for r in rest if not r.startswith("k")]
-        out.append((storage[0] if storage else dtype,
-                    dict(tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads),
-                         gemm_split_k=split[0] if split else 1)))
+        chain = [int(r[1:]) for r in rest if r.startswith("h")]
+        storage = [r for r in rest if r[0] not in "kh"]
+        opts = dict(tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads),
+                    gemm_split_k=split[0] if split else 1)
+        if chain:
+            opts.update(hodlr_max_k_tiles=chain[0])
+        out.append((storage[0] if storage else dtype, opts))
     return out
 
 
@@ -208,9 +213,10 @@ def main(argv=None):
                     help="one robot on CUDA: where the packed product reads its x segments from, compared "
                          "(RotatedRestInverse packed_stage_x)")
     ap.add_argument("--gemm", nargs="*", default=["64x64x32:128"],
-                    help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage][:kS] "
+                    help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage][:kS][:hT] "
                          "(storage: float32 or float64, default the state's type; kS: the inner dimension "
-                         "split over S thread blocks per output tile)")
+                         "split over S thread blocks per output tile; hT: the hodlr product's most inner tiles "
+                         "per thread block, 0 for no split, such a spec serving hodlr only)")
     ap.add_argument("--assembly", nargs="*", default=["atomic"], choices=["atomic", "gather"],
                     help="how the step matrix's blocks are summed (ImplicitEuler assembly), compared")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
@@ -313,7 +319,8 @@ def main(argv=None):
                     (solver, "rotated-rest-inverse", p, storage, g, mv, guess, asm)
                     for asm in a.assembly for guess in a.initial_guess
                     for solver in a.solvers for mv in matvecs(solver) for p in a.products
-                    for storage, g in (gemm_options(a.gemm, dtype) if p in ("gemm", "hodlr") else [("float32", {})])] + [
+                    for storage, g in (gemm_options(a.gemm, dtype) if p in ("gemm", "hodlr") else [("float32", {})])
+                    if p == "hodlr" or "hodlr_max_k_tiles" not in g] + [
                     (solver, "rotated-two-level", k, None, {}, mv, guess, asm) for asm in a.assembly
                     for guess in a.initial_guess for solver in a.solvers for mv in matvecs(solver)
                     for k in a.two_level]
@@ -346,7 +353,8 @@ def main(argv=None):
                     product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
                     if product in ("gemm", "hodlr"):
                         split = f", split k {P.split_k}" if P.split_k > 1 and product == "gemm" else ""
-                        form = (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, rank <= {P.hodlr_form.max_rank()}"
+                        form = (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, rank <= {P.hodlr_form.max_rank()}, "
+                                f"<= {P.hodlr_max_k_tiles or 'all'} k-tiles per block"
                                 if product == "hodlr" else "")
                         product = f"{product} ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split}{form})"
                     if sim.solver.assembly != "atomic":

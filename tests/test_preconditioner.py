@@ -235,7 +235,8 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
                          [(None, "gemv", "float64", False, 1), (2, "gemv", "float64", False, 1),
                           (None, "gemm", "float64", False, 1), (None, "gemm", "float32", False, 1),
                           (None, "gemm", "float64", False, 3), (None, "gemm", "float32", False, 5),
-                          (None, "hodlr", "float64", False, 1), (None, "hodlr", "float32", False, 1),
+                          (None, "hodlr", "float64", False, 0), (None, "hodlr", "float64", False, 1),
+                          (None, "hodlr", "float64", False, 3), (None, "hodlr", "float32", False, 1),
                           (None, "packed", "float64", False, 1), (2, "packed", "float64", False, 1),
                           (None, "packed", "float64", True, 1), (2, "packed", "float64", True, 1),
                           (2, "packed", "float64", False, 4)])
@@ -245,7 +246,9 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
     (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles; with float32
     storage in a float64 state, its rows converted to float32 and back; `group` > 1: its inner
     dimension split over that many thread blocks per output tile, summed by atomics; "hodlr": the
-    grouped products of the HODLR form's padded pieces, against the matrix that form stands for) or the packed
+    grouped products of the HODLR form's padded pieces, against the matrix that form stands for,
+    `group` the most inner tiles a thread block sums (0: no split; 1: every piece split into
+    single tiles)) or the packed
     upper-triangle blocks (8 x 8, the last one partial), with x read from global memory or
     staged in shared memory, one block or 4 per thread block (the last group partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
@@ -255,8 +258,13 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
                                               product=product, tile=(8, 2, 4), packed_block=8,
                                               packed_stage_x=stage_x,
                                               packed_blocks_per_group=group if product == "packed" else 1,
-                                              gemm_split_k=group if product == "gemm" else 1)
+                                              gemm_split_k=group if product == "gemm" else 1,
+                                              hodlr_max_k_tiles=group if product == "hodlr" else 8)
     assert P.product == product
+    if product == "hodlr":  # the split made as many problems as the pieces have inner tiles
+        problems = sum(len(a) for _, (a, *_), *_ in P.hodlr_launches)
+        tiles = sum(int(k.numpy().sum()) for _, (_, _, k, _), *_ in P.hodlr_launches)
+        assert problems == tiles if group == 1 else problems < tiles
     sim.run(0.05, tensions=[0.2, 0.1, 0.0, 0.3, 0.05])  # bent: the nodal rotations are not the identity
     R = P.R.numpy()
     assert np.abs(R - np.eye(3)).max() > 1e-3
@@ -315,3 +323,24 @@ def test_preconditioner_options_are_checked_and_reach_the_gemm_product(device):
         make_preconditioner("rotated-rest-inverse", sim.solver, sim.dt, options={"tiles": (8, 8, 8)})
     with pytest.raises(ModelError, match="are not options of 'block-jacobi'; it takes none"):
         make_preconditioner("block-jacobi", sim.solver, sim.dt, options={"tile": (8, 8, 8)})
+
+
+@pytest.mark.parametrize("max_k_tiles", [None, 1, 3, 4, 100])
+def test_grouped_problems_cover_each_inner_range_once(max_k_tiles):
+    """Each problem's inner range [0, rows) is cut into contiguous parts of at most max_k_tiles
+    tiles (near-equal), which read A's and B's matching columns and rows and add into the same
+    output columns."""
+    from kernels.precond import grouped_problems
+
+    a_col, c_col, rows, tk = [0, 40, 120], [7, 3, 11], 40, 4  # 10 tiles per problem
+    a, b, k, c = grouped_problems(a_col, c_col, rows, tk, max_k_tiles)
+    for p, (a0, c0) in enumerate(zip(a_col, c_col)):
+        mine = np.flatnonzero(b // rows == p)
+        starts = b[mine] - p * rows
+        np.testing.assert_array_equal(a[mine], a0 + starts)
+        np.testing.assert_array_equal(c[mine], c0)
+        covered = np.concatenate([np.arange(s, s + tk * kk) for s, kk in zip(starts, k[mine])])
+        np.testing.assert_array_equal(np.sort(covered), np.arange(rows))
+        assert k[mine].max() <= (max_k_tiles or 10) and k[mine].max() - k[mine].min() <= 1
+    with pytest.raises(ValueError, match="multiple of tile_k"):
+        grouped_problems(a_col, c_col, 42, tk)

@@ -47,7 +47,7 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import (cast_copy, gather_columns_kernel, grouped_gemm_kernel, invert_diagonal_blocks,
+from kernels.precond import (cast_copy, gather_columns_kernel, grouped_gemm_kernel, grouped_problems, invert_diagonal_blocks,
                              packed_symmetric_kernel,
                              precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
@@ -203,6 +203,14 @@ class RotatedRestInverse:
             cheaper form, in the order of their nodes along the rest shape's principal axis
             (warpsoft.hodlr.axis_order; the robots' rows are then permuted into it and back around
             the product, two launches). Not yet measured on a GPU.
+        hodlr_max_k_tiles: product="hodlr": the most inner tiles one thread block of a grouped
+            product sums; a piece with more is split into near-equal parts whose partial tiles
+            add by atomics (kernels/precond.py grouped_problems). The restriction to a level's
+            rank (X_c V) is a tall, skinny product: without the split the first level of a
+            1024-robot batch of the 709-node trunk is 32 thread blocks each chaining 34 tile
+            loads, a serial chain as long as half the dense product's on a quarter of the GPU's
+            multiprocessors; 8 (default) gives it 160 blocks of at most 7. A choice from the
+            launch shapes, not yet measured on a GPU; 0 or None: no split.
         gemm_split_k: thread blocks per tile of the gemm product's output, each taking a
             contiguous part of the inner dimension and adding its partial tile by atomics
             (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops.
@@ -215,7 +223,8 @@ class RotatedRestInverse:
 
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
                  tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32, packed_stage_x=False,
-                 packed_blocks_per_group=1, gemm_split_k=1, hodlr_levels=3, hodlr_tol=1e-7):
+                 packed_blocks_per_group=1, gemm_split_k=1, hodlr_levels=3, hodlr_tol=1e-7,
+                 hodlr_max_k_tiles=8):
         m = self.model = solver.model
         self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
@@ -258,6 +267,10 @@ class RotatedRestInverse:
             self.packed = packed_symmetric_kernel(m.scalar, pscalar, RB, T, self.packed_stage_x, self.packed_group)
             rows = nb * T
         elif product == "hodlr":
+            if hodlr_max_k_tiles is not None and int(hodlr_max_k_tiles) < 0:
+                raise ModelError(f"hodlr_max_k_tiles must be a number of inner tiles >= 1, or 0 or None for no "
+                                 f"split; got {hodlr_max_k_tiles}")
+            self.hodlr_max_k_tiles = int(hodlr_max_k_tiles or 0)
             self._build_hodlr(A0inv, pscalar, tuple(int(t) for t in tile), hodlr_levels, hodlr_tol)
             rows = n
         else:
@@ -329,11 +342,15 @@ class RotatedRestInverse:
         a_col, c_col, D = leaves
         S = D.shape[1]
         self.P = arr(D)
-        # (input "x" or "T", a_col, right factors, rows per problem, output width, output "y" or "T", c_col)
-        self.hodlr_launches = [("x", i32(a_col), self.P, S, S, "y", i32(c_col))]
+
+        def launch(src, a, c, B, rows, width, dst):
+            # (input "x" or "T", its problems (a_col, b_row, k_tiles, c_col), right factors, output width, "y" or "T")
+            return (src, tuple(i32(v) for v in grouped_problems(a, c, rows, tk, self.hodlr_max_k_tiles)), B, width, dst)
+
+        self.hodlr_launches = [launch("x", a_col, c_col, self.P, S, S, "y")]
         for (ra, rc, Br, Sl, K), (pa, pc, Bp, K2, Sl2) in levels_:
-            self.hodlr_launches.append(("x", i32(ra), arr(Br), Sl, K, "T", i32(rc)))
-            self.hodlr_launches.append(("T", i32(pa), arr(Bp), K2, Sl2, "y", i32(pc)))
+            self.hodlr_launches.append(launch("x", ra, rc, arr(Br), Sl, K, "T"))
+            self.hodlr_launches.append(launch("T", pa, pc, arr(Bp), K2, Sl2, "y"))
         self.hodlr_T = wp.zeros((self.num_robots, max(t_width, 1)), dtype=pscalar, device=dev)
         self.gemm = grouped_gemm_kernel(pscalar, tm, tn, tk)
 
@@ -341,7 +358,7 @@ class RotatedRestInverse:
         """The device arrays the product reads each CG iteration (the dense inverse, or the HODLR
         form's leaves and factors)."""
         if self.product == "hodlr":
-            return [B for _, _, B, *_ in self.hodlr_launches]
+            return [B for _, _, B, _, _ in self.hodlr_launches]
         return [self.P]
 
     @staticmethod
@@ -412,10 +429,10 @@ class RotatedRestInverse:
                 y.zero_()
                 self.hodlr_T.zero_()
                 io = dict(x=x, y=y, T=self.hodlr_T)
-                for src, a_col, B, rows, width, dst, c_col in self.hodlr_launches:
+                for src, (a_col, b_row, k_tiles, c_col), B, width, dst in self.hodlr_launches:
                     wp.launch_tiled(self.gemm, dim=[-(-self.num_robots // tm), width // tn, a_col.shape[0]],
                                     block_dim=self.block_dim, device=m.device,
-                                    inputs=[io[src], a_col, B, rows, rows // tk, io[dst], c_col])
+                                    inputs=[io[src], a_col, B, b_row, k_tiles, io[dst], c_col])
                 if self.hodlr_order is not None:
                     wp.launch(gather, y.shape, device=m.device, inputs=[y, inverse, yo])
                     y = yo
