@@ -12,6 +12,12 @@ bent trunk with R P R^T for P exact, rounded to float32, and each HODLR form, fr
 to the relative tolerance `--cg-tol`: the iterations a compressed inverse would cost.
 
     python scripts/study_hodlr.py [--size 700] [--levels 1 2 3 4] [--tol 1e-4 1e-6 1e-8]
+
+With `--launch-shapes B` it prints instead the launches of the preconditioner's hodlr product
+(RotatedRestInverse product="hodlr", its default levels, tolerance and 64x64x32 tiles) for a
+batch of B robots, with and without the split of each piece's inner dimension
+(`--max-k-tiles`): thread blocks per launch and the longest chain of tile loads one block
+runs, beside the dense gemm product's single launch. Arithmetic about the launches, no timing.
 """
 from __future__ import annotations
 
@@ -55,7 +61,13 @@ def main(argv=None):
     ap.add_argument("--tension", type=float, default=0.05, help="per cable [N]")
     ap.add_argument("--cg-tol", type=float, default=1e-6)
     ap.add_argument("--equilibrium-cache", default=None)
+    ap.add_argument("--launch-shapes", type=int, default=None, metavar="B",
+                    help="print the hodlr product's launch shapes for a batch of B robots instead")
+    ap.add_argument("--max-k-tiles", type=int, nargs="*", default=[0, 8],
+                    help="with --launch-shapes: the splits compared (RotatedRestInverse hodlr_max_k_tiles)")
     a = ap.parse_args(argv)
+    if a.launch_shapes:
+        return launch_shapes(a)
     sim, A, b = pulled_step_system(a.size, a.steps, a.tension, a.equilibrium_cache, linear_solver="fused-cg",
                                    preconditioner_storage="float64", tol=1e-10)
     robot, s = sim.robot, sim.solver
@@ -78,6 +90,28 @@ def main(argv=None):
         for tol in a.tol:
             form = hodlr(P, levels=levels, tol=tol, granule=1)  # exact bisections, no tile padding
             row("HODLR", levels, f"{tol:g}", form.max_rank(), form.multiply_adds(), form.dense())
+
+
+def launch_shapes(a):
+    from warpsoft.preconditioner import RotatedRestInverse
+
+    sim, _, _ = pulled_step_system(a.size, 0, a.tension, a.equilibrium_cache, linear_solver="fused-cg")
+    B, n = a.launch_shapes, 3 * sim.robot.num_nodes
+    print(f"# ~{a.size} trunk, n = {n} DOFs, a batch of {B} robots, 64x64x32 tiles: thread blocks per launch "
+          f"and the longest chain of tile loads (inner tiles) one block runs")
+    print("| product | launch | problems | thread blocks | longest chain | multiply-adds / n^2 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    tm, tn, tk = 64, 64, 32
+    print(f"| gemm | X P | 1 | {-(-B // tm) * -(-n // tn)} | {-(-n // tk)} | 1.000 |")
+    for k in a.max_k_tiles:
+        P = RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="hodlr", tile=(tm, tn, tk),
+                               hodlr_max_k_tiles=k)
+        names = ["leaves"] + [f"level {i // 2 + 1} {'restrict' if i % 2 == 0 else 'prolong'}"
+                              for i in range(len(P.hodlr_launches) - 1)]
+        for name, (_, (_, _, k_tiles, _), _, width, _) in zip(names, P.hodlr_launches):
+            kt = k_tiles.numpy()
+            print(f"| hodlr, <= {k or 'all'} k-tiles | {name} | {len(kt)} | {-(-B // tm) * (width // tn) * len(kt)} | "
+                  f"{kt.max()} | {width * kt.sum() * tk / n ** 2:.3f} |")
 
 
 if __name__ == "__main__":

@@ -114,3 +114,5 @@ def test_hodlr_product_uses_the_axis_order_where_the_numbering_is_worse(device):
     exact = RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm").dense()
     Q = P.dense()  # in the mesh's numbering again
     assert np.linalg.norm(Q - exact, 2) <= 10 * P.hodlr_tol * np.linalg.norm(exact, 2)
+    with pytest.raises(ModelError, match="hodlr_max_k_tiles must be"):
+        RotatedRestInverse(sim.solver, sim.dt, product="hodlr", tile=(8, 2, 4), hodlr_max_k_tiles=-1)
