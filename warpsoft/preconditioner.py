@@ -47,9 +47,8 @@ import warp as wp
 import warp.optim.linear as wla
 
 from kernels.cg import LAYOUT_INTERLEAVED, LAYOUT_NODES, LAYOUT_NONE, NUM_SCALARS
-from kernels.precond import (cast_copy, gather_columns_kernel, grouped_gemm_kernel, grouped_problems, invert_diagonal_blocks,
-                             packed_symmetric_kernel,
-                             precond_kernels, row_dot_kernel,
+from kernels.precond import (cast_copy, gather_columns_kernel, grouped_gemm_kernel, grouped_problems,
+                             invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
 
 from .errors import ModelError
