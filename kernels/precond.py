@@ -392,13 +392,13 @@ def grouped_problems(a_col, c_col, rows_per_problem, tile_k, max_k_tiles=None):
         raise ValueError(f"grouped gemm: {rows_per_problem} rows per problem is not a multiple of tile_k = {tile_k}")
     total = rows_per_problem // tile_k
     parts = 1 if not max_k_tiles else -(-total // int(max_k_tiles))
-    bounds = [round(i * total / parts) for i in range(parts + 1)]  # near-equal, in whole tiles
-    out = ([], [], [], [])
-    for p, (a, c) in enumerate(zip(a_col, c_col)):
-        for lo, hi in zip(bounds[:-1], bounds[1:]):
-            for lst, v in zip(out, (a + lo * tile_k, p * rows_per_problem + lo * tile_k, hi - lo, c)):
-                lst.append(v)
-    return tuple(np.asarray(v, dtype=np.int32) for v in out)
+    bounds = np.round(np.arange(parts + 1) * total / parts).astype(np.int64)  # near-equal, in whole tiles
+    start = bounds[:-1] * tile_k  # each part's first inner index within its problem, parts of a problem adjacent
+    a = (np.asarray(a_col)[:, None] + start).ravel()
+    b = (np.arange(len(a_col))[:, None] * rows_per_problem + start).ravel()
+    k = np.tile(np.diff(bounds), len(a_col))
+    c = np.repeat(np.asarray(c_col), parts)
+    return tuple(v.astype(np.int32) for v in (a, b, k, c))
 
 
 @functools.lru_cache(maxsize=None)
