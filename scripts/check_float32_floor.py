@@ -8,7 +8,10 @@ A dv = b (ImplicitEuler's, kernels/fem.py):
 
 - ||b - A fl32(x*)|| / ||b||, in float64 arithmetic: the floor set by rounding the solution;
 - the same with A, b rounded to float32 and the product taken in float32: what a float32 CG
-  computes for its best possible iterate.
+  computes for its best possible iterate;
+- ||(fl32(A) - A) x*|| / ||b||: the floor of a float64 CG whose matrix alone is stored in float32
+  (half the sparse product's bytes), equal to the true residual of fl32(A)'s own exact solution
+  to first order; printed with that solution's relative distance to x*.
 
 Where the floor is above the solver's tolerance (the issue's 1e-6), the float32 CG's last
 iterations reduce r_k below what its iterates can represent, and no initial guess can save them:
@@ -34,8 +37,9 @@ def main(argv=None):
     ap.add_argument("--equilibrium-cache", default=None)
     a = ap.parse_args(argv)
     print("| trunk | nodes | DOFs | steps | rel. residual of fl32(x*) (float64 product) "
-          "| the same, A, b and product in float32 |")
-    print("| --- | --- | --- | --- | --- | --- |")
+          "| the same, A, b and product in float32 | float32-stored A: rel. residual of x* "
+          "| its exact solution's rel. distance to x* |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for key in a.sizes:
         sim, A, b = pulled_step_system(key, a.steps, a.tension, a.equilibrium_cache, linear_solver="scipy-direct")
         robot = sim.robot
@@ -45,8 +49,12 @@ def main(argv=None):
         floor64 = np.linalg.norm(b - A @ x32.astype(np.float64)) / nb
         r32 = b.astype(np.float32) - A.astype(np.float32) @ x32
         floor32 = np.linalg.norm(r32.astype(np.float64)) / nb
-        print(f"| ~{key} | {robot.num_nodes} | {3 * robot.num_nodes} | {a.steps} | {floor64:.2e} | {floor32:.2e} |",
-              flush=True)
+        A_fl32 = A.astype(np.float32).astype(np.float64)
+        stored32 = np.linalg.norm(A_fl32 @ x - A @ x) / nb
+        x_fl32 = spla.spsolve(A_fl32.tocsc(), b)
+        dist = np.linalg.norm(x_fl32 - x) / np.linalg.norm(x)
+        print(f"| ~{key} | {robot.num_nodes} | {3 * robot.num_nodes} | {a.steps} | {floor64:.2e} | {floor32:.2e} "
+              f"| {stored32:.2e} | {dist:.2e} |", flush=True)
 
 
 if __name__ == "__main__":
