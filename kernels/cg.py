@@ -17,7 +17,9 @@ convergence test and rolls its scalars over: `robot_step`), and `cg_matvec` (w =
 u = PA Y (+ PB YB) read on the fly, PA Y being R y for the rotated rest inverse, D^{-1} r for block
 Jacobi and D^{-1} r + R y for the two-level preconditioner, and the two dot products; its thread 0 sets the loop condition), either one thread
 per node (block row, MATVEC_ROWS) or one thread per nonzero 3x3 block (MATVEC_BLOCKS: w summed by
-atomics, delta = sum over blocks of u_i . A_ij u_j, for more threads on small meshes). Every robot of a
+atomics, delta = sum over blocks of u_i . A_ij u_j, for more threads on small meshes) or one thread per
+block on or above the diagonal (MATVEC_UPPER: A is symmetric, so each such block A_ij adds A_ij u_j to
+w_i and A_ij^T u_i to w_j, and only half the blocks are read). Every robot of a
 batch has its own scalars (row b of S) and stops on its own test (its flag F[b]); robots
 never couple. The per-node kernels run one thread per node in blocks of `wp.block_dim()`
 threads: a block that lies within one robot sums its dot products in shared memory first
@@ -47,6 +49,8 @@ LAYOUT_NODES = 2        # gemm: one vec3 per node, robot-major (a B x n matrix)
 
 MATVEC_ROWS = "rows"      # cg_matvec: one thread per node
 MATVEC_BLOCKS = "blocks"  # cg_matvec_blocks: one thread per nonzero block
+MATVEC_UPPER = "upper"    # cg_matvec_upper: one thread per nonzero block on or above the diagonal (A = A^T)
+MATVECS = (MATVEC_ROWS, MATVEC_BLOCKS, MATVEC_UPPER)
 
 
 @functools.lru_cache(maxsize=None)
@@ -122,7 +126,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
     """The fused CG kernels for state type `scalar`, the preconditioner input `layout`,
     (LAYOUT_INTERLEAVED) `robots_per_group` robots interleaved per group, the `matvec` form and
     whether the preconditioned residual has `two_terms` (u = PA Y + PB YB)."""
-    zero_w = matvec == MATVEC_BLOCKS  # w is summed by atomics: zeroed where it was last read
+    zero_w = matvec in (MATVEC_BLOCKS, MATVEC_UPPER)  # w is summed by atomics: zeroed where it was last read
     fk = fem_kernels(scalar)
     vec3, mat33 = fk["vec3"], fk["mat33"]
     RB = int(robots_per_group)
@@ -311,6 +315,42 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
             loop_test(F, cond, max_iterations, num_robots)
 
     @wp.kernel(module="unique")
+    def cg_matvec_upper(upper: wp.array(dtype=wp.int32), block_row: wp.array(dtype=wp.int32),
+                        columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33),
+                        Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3),
+                        r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), upper_robot: wp.array(dtype=wp.int32),
+                        S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
+                        max_iterations: int, num_robots: int, num_upper: int):
+        # cg_matvec of a symmetric A with one thread per block k = upper[q] = (i, j), j >= i:
+        # w_i += A_k u_j and, off the diagonal, w_j += A_k^T u_i (w zeroed by cg_update);
+        # delta += u_i . A_k u_j, twice off the diagonal (u_j . A_k^T u_i is the same number);
+        # the diagonal block's thread adds gamma's r_i . u_i
+        blk, lane = wp.tid()
+        q, b, uniform = thread_item(upper_robot, blk, lane, num_upper)
+        ru = scalar(0.0)
+        wu = scalar(0.0)
+        if q < num_upper:
+            k = upper[q]
+            i = block_row[k]
+            j = columns[k]
+            Ak = values[k]
+            ui = precond_at(i, PA, Y, PB, YB)
+            if i == j:
+                t = Ak * ui
+                wp.atomic_add(w, i, t)
+                wu = wp.dot(ui, t)
+                ru = wp.dot(r[i], ui)
+            else:
+                t = Ak * precond_at(j, PA, Y, PB, YB)
+                wp.atomic_add(w, i, t)
+                wp.atomic_add(w, j, wp.transpose(Ak) * ui)
+                wu = scalar(2.0) * wp.dot(ui, t)
+        robot_add(S, b, GAMMA, uniform, ru, lane)
+        robot_add(S, b, DELTA, uniform, wu, lane)
+        if q == 0:
+            loop_test(F, cond, max_iterations, num_robots)
+
+    @wp.kernel(module="unique")
     def cg_count(F: wp.array(dtype=wp.int32), num_robots: int, counts: wp.array(dtype=wp.int64)):
         # after a solve (one thread per robot): counts[0] += iterations, counts[1] += robots not converged
         b = wp.tid()
@@ -320,4 +360,5 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
             wp.atomic_add(counts, 1, wp.int64(1))
 
     return dict(cg_reset=cg_reset, cg_init=cg_init, cg_update=cg_update, cg_robot_step=cg_robot_step,
-                cg_matvec=cg_matvec, cg_matvec_blocks=cg_matvec_blocks, cg_count=cg_count)
+                cg_matvec=cg_matvec, cg_matvec_blocks=cg_matvec_blocks, cg_matvec_upper=cg_matvec_upper,
+                cg_count=cg_count)

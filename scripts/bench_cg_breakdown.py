@@ -7,7 +7,8 @@ graph's gap between dependent kernels, as inside the solve), for the variants th
 that latency:
 
 - the vector kernels (cg_update, cg_matvec) at several threads per block (`--block-dims`),
-  and the matrix product as one thread per node ("rows") or per nonzero block ("blocks");
+  and the matrix product as one thread per node ("rows"), per nonzero block ("blocks") or per block
+  on or above the diagonal ("upper": half the blocks read, each adding its transpose too);
 - the packed dense product (`--packed T:x`, x "global", "shared" or "wN": its block size, and
   where its x segments are read from or how many blocks one thread block takes;
   RotatedRestInverse packed_block, packed_stage_x, packed_blocks_per_group);
@@ -159,7 +160,7 @@ def main(argv=None):
             us)
     cg = s._fused
     base = {}
-    for mv in ("rows", "blocks"):
+    for mv in ("rows", "blocks", "upper"):
         for bd in a.block_dims:
             f = FusedCG(s, a.tol, s.max_iterations, block_dim=bd, matvec=mv)
             if mv == "rows":

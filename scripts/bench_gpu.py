@@ -226,8 +226,9 @@ def main(argv=None):
     ap.add_argument("--unroll", type=int, nargs="*", default=[2],
                     help="fused-cg: iterations per test of the device loop's condition, compared (single robot); "
                          "the batches use the first")
-    ap.add_argument("--cg-matvec", nargs="*", default=["rows"], choices=["rows", "blocks"],
-                    help="fused-cg: its matrix product, a thread per node or per nonzero block (one robot: with each "
+    ap.add_argument("--cg-matvec", nargs="*", default=["rows"], choices=["rows", "blocks", "upper"],
+                    help="fused-cg: its matrix product, a thread per node, per nonzero block or per block on or above "
+                         "the diagonal (one robot: with each "
                          "--unroll and --cg-block-dim; batches: each)")
     ap.add_argument("--cg-block-dim", type=int, nargs="*", default=[256],
                     help="fused-cg: threads per block of its vector kernels (single robot)")
@@ -313,7 +314,7 @@ def main(argv=None):
             u = rng.uniform(0.0, 0.1, joined.num_cables)
             for dtype in a.dtypes:
                 # gemm: the stored inverse in the state's type unless a --gemm variant says otherwise
-                # fused-cg once per --cg-matvec (a thread per node row, or per nonzero block: coalesced reads)
+                # fused-cg once per --cg-matvec (a thread per node row, per nonzero block: coalesced reads, or per upper block)
                 matvecs = lambda solver: a.cg_matvec if solver == "fused-cg" else ["rows"]
                 configs = [(None, None, None, None, {}, "rows", a.initial_guess[0], "atomic")] if dev.is_cpu else [
                     (solver, "rotated-rest-inverse", p, storage, g, mv, guess, asm)

@@ -75,7 +75,8 @@ def dense_preconditioner(solver):
 @pytest.mark.parametrize("preconditioner,product,matvec", [
     ("block-jacobi", "gemv", "rows"), ("block-jacobi", "gemv", "blocks"), ("rotated-rest-inverse", "gemv", "rows"),
     ("rotated-rest-inverse", "packed", "rows"), ("rotated-rest-inverse", "packed", "blocks"),
-    ("rotated-rest-inverse", "gemm", "rows"), ("rotated-two-level", "-", "rows"), ("rotated-two-level", "-", "blocks")])
+    ("rotated-rest-inverse", "gemm", "rows"), ("rotated-two-level", "-", "rows"), ("rotated-two-level", "-", "blocks"),
+    ("block-jacobi", "gemv", "upper"), ("rotated-rest-inverse", "gemm", "upper"), ("rotated-two-level", "-", "upper")])
 def test_fused_cg_follows_textbook_pcg(device, preconditioner, product, matvec):
     s, m = bent_solver(device, preconditioner, product, matvec)
     A = s._scipy_matrix().tocsr()
@@ -142,7 +143,7 @@ def test_fused_cg_stops_each_robot_on_its_own_test_and_caps_iterations(device):
     assert cg.F.numpy()[:3].tolist() == [1, 1, 0]
 
 
-@pytest.mark.parametrize("matvec", ["rows", "blocks"])
+@pytest.mark.parametrize("matvec", ["rows", "blocks", "upper"])
 def test_mixed_batch_with_fused_cg_matches_runs_alone(device, matvec):
     """Robots of different meshes (block Jacobi, per-robot scalars) each follow their run alone."""
     robots = [beam(cells=(8, 2, 2)), beam(4e5, cells=(6, 1, 2), length=0.04)]

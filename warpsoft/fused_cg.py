@@ -28,7 +28,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from kernels.cg import BB, LAYOUT_INTERLEAVED, MATVEC_BLOCKS, MATVEC_ROWS, NUM_SCALARS, RR_LAST, cg_kernels
+from kernels.cg import (BB, LAYOUT_INTERLEAVED, MATVEC_BLOCKS, MATVEC_ROWS, MATVEC_UPPER, MATVECS, NUM_SCALARS,
+                        RR_LAST, cg_kernels)
 
 from .errors import ModelError
 
@@ -44,8 +45,11 @@ class FusedCG:
             summed per block first); the cpu device runs blocks of one thread.
         unroll: iterations per test of the loop condition (up to unroll - 1 iterations after
             convergence are run as no-ops, and not counted).
-        matvec: "rows" (one thread per node) or "blocks" (one thread per nonzero 3x3 block of
-            A, about 15 times the threads: for meshes too small to fill the GPU).
+        matvec: "rows" (one thread per node), "blocks" (one thread per nonzero 3x3 block of
+            A, about 15 times the threads: for meshes too small to fill the GPU) or "upper" (one
+            thread per block on or above the diagonal, each adding itself and its transpose: half
+            the blocks' bytes read, twice the atomics per block; A must be symmetric, as the step
+            matrix of ImplicitEuler is).
     """
 
     def __init__(self, solver, tol, max_iterations, block_dim=256, unroll=1, matvec=MATVEC_ROWS):
@@ -58,8 +62,8 @@ class FusedCG:
         self.unroll = int(unroll)
         if self.unroll < 1:
             raise ModelError(f"FusedCG: unroll must be >= 1 iterations per test; got {unroll}")
-        if matvec not in (MATVEC_ROWS, MATVEC_BLOCKS):
-            raise ModelError(f"FusedCG: matvec must be {MATVEC_ROWS!r} or {MATVEC_BLOCKS!r}; got {matvec!r}")
+        if matvec not in MATVECS:
+            raise ModelError(f"FusedCG: matvec must be one of {MATVECS}; got {matvec!r}")
         self.matvec = matvec
         dev, N = m.device, m.num_nodes
         self.block_dim = 1 if dev.is_cpu else int(block_dim)
@@ -69,6 +73,11 @@ class FusedCG:
         self.node_robot = wp.array(robot, dtype=wp.int32, device=dev)
         if matvec == MATVEC_BLOCKS:  # the robot of each nonzero block (its row's)
             self.nonzero_robot = wp.array(robot[m.block_row.numpy()], dtype=wp.int32, device=dev)
+        if matvec == MATVEC_UPPER:  # the blocks on or above the diagonal, in storage order, and their robots
+            rows = m.block_row.numpy()
+            upper = np.flatnonzero(m.columns_np[:len(rows)] >= rows).astype(np.int32)
+            self.upper = wp.array(upper, dtype=wp.int32, device=dev)
+            self.upper_robot = wp.array(robot[rows[upper]], dtype=wp.int32, device=dev)
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         io = self.P.fused_buffers()  # the product's input and output, in the preconditioner's layout
         layout = self.P.fused_layout
@@ -117,6 +126,12 @@ class FusedCG:
                                                     self.YB, self.r,
                                                     self.w, self.nonzero_robot, self.S, self.F, self.condition,
                                                     self.max_iterations, self.num_robots, m.nnzb], items=m.nnzb)
+            return
+        if self.matvec == MATVEC_UPPER:
+            self._launch_nodes("cg_matvec_upper", [self.upper, m.block_row, A.columns, A.values, self.PA, self.Y,
+                                                   self.PB, self.YB, self.r, self.w, self.upper_robot, self.S,
+                                                   self.F, self.condition, self.max_iterations, self.num_robots,
+                                                   self.upper.shape[0]], items=self.upper.shape[0])
             return
         self._launch_nodes("cg_matvec", [A.offsets, A.columns, A.values, self.PA, self.Y, self.PB, self.YB,
                                          self.r, self.w,

@@ -95,7 +95,9 @@ class ImplicitEuler:
         coarse_modes: the coarse space of preconditioner="rotated-two-level"
             (warpsoft.preconditioner.RotatedTwoLevel).
         cg_matvec, cg_block_dim: of "fused-cg", its matrix product ("rows": a thread per node,
-            "blocks": a thread per nonzero block) and its threads per block on CUDA.
+            "blocks": a thread per nonzero block, "upper": a thread per block on or above the
+            diagonal, adding its transpose too: warpsoft.fused_cg.FusedCG) and its threads per
+            block on CUDA.
         initial_guess: where each step's iterative solve starts (the direct and lagged-LU solves
             take none): "zero", "previous" (the last step's solution), "linear" or "quadratic"
             (the polynomial through the last two or three steps' solutions, extrapolated one
