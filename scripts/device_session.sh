@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# The GPU figures still owed to issue 6, as one script for the device tool's second call (the
+# first copies the first warp-lang part; see scripts/device_wheel_parts.sh). Run it on the GPU
+# machine from the repository root:
+#
+#   call 1 (carry .whlparts/xa):  mkdir -p /tmp/wp && cp .whlparts/xa/* /tmp/wp/
+#   call 2 at once (carry .whlparts/xb .whlparts/small .gpu .shared):
+#       cp .whlparts/xb/* /tmp/wp/ && bash scripts/device_session.sh full     # or short, last, tests
+#
+# Here, before: `bash scripts/device_wheel_parts.sh`; the trunks' equilibria in .gpu/eq (any bench
+# with --equilibrium-cache .gpu/eq solves them once, 8 min on this CPU); the shared trunk mesh in
+# .shared/meshes (cp -r ../shared/meshes/softrobots-trunk .shared/meshes/). The Warp kernel cache
+# comes back as $OUT/kcache.tar.xz: keep it as .gpu/kcache.tar.xz for the next run (no recompiles
+# of unchanged kernels; each tile shape of the gemm takes ~40 s to compile on an H100).
+#
+# Plans, each ending well inside a 600 s call (T* override the timeouts, in seconds):
+#   full   the batch's products (hodlr, gemm; split and unsplit), each launch alone, the 20k and
+#          100k-tet trunks, the gather assembly and the upper matvec end to end, the float32 batch
+#   short  the batch's products, each launch alone, the large trunks
+#   last   the batch's two products end to end, each launch alone
+#   tests  the device-parametrised tests never run on a GPU, the two-level preconditioner on the
+#          large trunks
+set -o pipefail
+plan=${1:-full}
+mkdir -p /tmp/site /tmp/wcache
+if [ ! -f /tmp/site/warp/__init__.py ]; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whlparts/small/*.whl
+    cat /tmp/wp/part.* | xz -d | tar xf - -C /tmp/site || { echo "warp-lang parts missing or broken: run call 1 first" >&2; exit 2; }
+    if [ -f .gpu/kcache.tar.xz ]; then tar xJf .gpu/kcache.tar.xz -C /tmp/wcache; fi
+fi
+export PYTHONPATH=/tmp/site:$PWD:$PWD/scripts PYTHONUNBUFFERED=1 WARPSOFT_SHARED=$PWD/.shared WARP_CACHE_PATH=/tmp/wcache
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+python3 -c "import warp; warp.init(); print('warp', warp.__version__)" || exit 2
+
+E=.gpu/eq
+B="--device cuda:0 --sizes --batches 1024 --batch-meshes 700 --solvers fused-cg --initial-guess projection --equilibrium-cache $E"
+batch_products() {  # $1: steps; $2: gemm specs
+    timeout "${T1:-175}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm --gemm $2 \
+        --assembly atomic --steps "$1" --json "$OUT/batch64.json" 2>&1 | tee "$OUT/batch64.log"
+}
+breakdown() {
+    timeout "${T2:-80}" python3 scripts/bench_cg_breakdown.py --device cuda:0 --size 700 --batch 1024 --reps 10 \
+        --steps 3 --block-dims 256 --dtype float64 --compare-products gemm hodlr --hodlr-max-k-tiles 8 0 \
+        --assembly atomic gather --packed --equilibrium-cache $E 2>&1 | tee "$OUT/breakdown.log"
+}
+large() {  # $1: extra options
+    timeout "${T3:-100}" python3 scripts/bench_gpu.py --device cuda:0 --sizes 20k-tets 100k-tets --batches \
+        --dtypes float64 --solvers fused-cg --initial-guess projection --steps 3 --equilibrium-cache $E $1 \
+        --json "$OUT/large${2:-}.json" 2>&1 | tee "$OUT/large${2:-}.log"
+}
+case "$plan" in
+    full)
+        batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
+        breakdown
+        large "--single-products -"
+        timeout "${T4:-95}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm \
+            --gemm 64x64x32:128:float32 --assembly gather --cg-matvec rows upper --steps 10 2>&1 | tee "$OUT/batch64g.log"
+        timeout "${T5:-75}" python3 scripts/bench_gpu.py $B --dtypes float32 --products hodlr gemm \
+            --gemm 64x64x32:128 --assembly gather --steps 10 2>&1 | tee "$OUT/batch32.log" ;;
+    short)
+        T1=${T1:-150} batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
+        T2=${T2:-75} breakdown
+        T3=${T3:-90} large "--single-products -" ;;
+    last)
+        T1=${T1:-110} batch_products 5 "64x64x32:128:float32"
+        T2=${T2:-60} breakdown ;;
+    tests)
+        timeout "${T1:-300}" python3 -m pytest -v -p no:cacheprovider -k cuda tests/test_hodlr.py tests/test_assembly.py \
+            tests/test_preconditioner.py tests/test_fem.py tests/test_cable.py tests/test_dynamics.py \
+            tests/test_feedback.py tests/test_fused_cg.py 2>&1 | tee "$OUT/tests.log"
+        T3=${T3:-200} large "--single-products --two-level 64" -twolevel ;;
+    *) echo "unknown plan $plan: full, short, last or tests" >&2; exit 2 ;;
+esac
+tar cf - -C /tmp/wcache . | xz -T8 -6 > "$OUT/kcache.tar.xz" && ls -la "$OUT/kcache.tar.xz"
