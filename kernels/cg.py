@@ -49,7 +49,7 @@ LAYOUT_NODES = 2        # gemm: one vec3 per node, robot-major (a B x n matrix)
 
 MATVEC_ROWS = "rows"      # cg_matvec: one thread per node
 MATVEC_BLOCKS = "blocks"  # cg_matvec_blocks: one thread per nonzero block
-MATVEC_UPPER = "upper"    # cg_matvec_upper: one thread per nonzero block on or above the diagonal (A = A^T)
+MATVEC_UPPER = "upper"    # cg_matvec_blocks too: one thread per block on or above the diagonal (A = A^T)
 MATVECS = (MATVEC_ROWS, MATVEC_BLOCKS, MATVEC_UPPER)
 
 
@@ -288,63 +288,37 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
             loop_test(F, cond, max_iterations, num_robots)
 
     @wp.kernel(module="unique")
-    def cg_matvec_blocks(block_row: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
-                         values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
-                         PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3), r: wp.array(dtype=vec3),
-                         w: wp.array(dtype=vec3), block_robot_id: wp.array(dtype=wp.int32),
+    def cg_matvec_blocks(items: wp.array(dtype=wp.int32), block_row: wp.array(dtype=wp.int32),
+                         columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33),
+                         Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3),
+                         r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), item_robot: wp.array(dtype=wp.int32),
                          S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
-                         max_iterations: int, num_robots: int, num_blocks: int):
-        # cg_matvec with one thread per nonzero block k = (i, j): w_i += A_k u_j (w zeroed by
-        # cg_update), delta += u_i . A_k u_j, and the diagonal block's thread adds gamma's r_i . u_i
+                         max_iterations: int, num_robots: int, num_items: int):
+        # cg_matvec with one thread per block k = (i, j): w_i += A_k u_j (w zeroed by cg_update),
+        # delta += u_i . A_k u_j, and the diagonal block's thread adds gamma's r_i . u_i. MATVEC_BLOCKS:
+        # every nonzero block, k = q (items unread). MATVEC_UPPER: k = items[q], the blocks with j >= i
+        # of a symmetric A, each off the diagonal also adding w_j += A_k^T u_i and counting twice in
+        # delta (u_j . A_k^T u_i is the same number)
         blk, lane = wp.tid()
-        k, b, uniform = thread_item(block_robot_id, blk, lane, num_blocks)
+        q, b, uniform = thread_item(item_robot, blk, lane, num_items)
         ru = scalar(0.0)
         wu = scalar(0.0)
-        if k < num_blocks:
+        if q < num_items:
+            k = q
+            if wp.static(matvec == MATVEC_UPPER):
+                k = items[q]
             i = block_row[k]
             j = columns[k]
-            t = values[k] * precond_at(j, PA, Y, PB, YB)
+            Ak = values[k]
+            t = Ak * precond_at(j, PA, Y, PB, YB)
             wp.atomic_add(w, i, t)
             u = precond_at(i, PA, Y, PB, YB)
             wu = wp.dot(u, t)
             if i == j:
                 ru = wp.dot(r[i], u)
-        robot_add(S, b, GAMMA, uniform, ru, lane)
-        robot_add(S, b, DELTA, uniform, wu, lane)
-        if k == 0:
-            loop_test(F, cond, max_iterations, num_robots)
-
-    @wp.kernel(module="unique")
-    def cg_matvec_upper(upper: wp.array(dtype=wp.int32), block_row: wp.array(dtype=wp.int32),
-                        columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33),
-                        Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3),
-                        r: wp.array(dtype=vec3), w: wp.array(dtype=vec3), upper_robot: wp.array(dtype=wp.int32),
-                        S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), cond: wp.array(dtype=wp.int32),
-                        max_iterations: int, num_robots: int, num_upper: int):
-        # cg_matvec of a symmetric A with one thread per block k = upper[q] = (i, j), j >= i:
-        # w_i += A_k u_j and, off the diagonal, w_j += A_k^T u_i (w zeroed by cg_update);
-        # delta += u_i . A_k u_j, twice off the diagonal (u_j . A_k^T u_i is the same number);
-        # the diagonal block's thread adds gamma's r_i . u_i
-        blk, lane = wp.tid()
-        q, b, uniform = thread_item(upper_robot, blk, lane, num_upper)
-        ru = scalar(0.0)
-        wu = scalar(0.0)
-        if q < num_upper:
-            k = upper[q]
-            i = block_row[k]
-            j = columns[k]
-            Ak = values[k]
-            ui = precond_at(i, PA, Y, PB, YB)
-            if i == j:
-                t = Ak * ui
-                wp.atomic_add(w, i, t)
-                wu = wp.dot(ui, t)
-                ru = wp.dot(r[i], ui)
-            else:
-                t = Ak * precond_at(j, PA, Y, PB, YB)
-                wp.atomic_add(w, i, t)
-                wp.atomic_add(w, j, wp.transpose(Ak) * ui)
-                wu = scalar(2.0) * wp.dot(ui, t)
+            elif wp.static(matvec == MATVEC_UPPER):
+                wp.atomic_add(w, j, wp.transpose(Ak) * u)
+                wu = scalar(2.0) * wu
         robot_add(S, b, GAMMA, uniform, ru, lane)
         robot_add(S, b, DELTA, uniform, wu, lane)
         if q == 0:
@@ -360,5 +334,4 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
             wp.atomic_add(counts, 1, wp.int64(1))
 
     return dict(cg_reset=cg_reset, cg_init=cg_init, cg_update=cg_update, cg_robot_step=cg_robot_step,
-                cg_matvec=cg_matvec, cg_matvec_blocks=cg_matvec_blocks, cg_matvec_upper=cg_matvec_upper,
-                cg_count=cg_count)
+                cg_matvec=cg_matvec, cg_matvec_blocks=cg_matvec_blocks, cg_count=cg_count)

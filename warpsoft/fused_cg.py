@@ -28,8 +28,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from kernels.cg import (BB, LAYOUT_INTERLEAVED, MATVEC_BLOCKS, MATVEC_ROWS, MATVEC_UPPER, MATVECS, NUM_SCALARS,
-                        RR_LAST, cg_kernels)
+from kernels.cg import BB, LAYOUT_INTERLEAVED, MATVEC_BLOCKS, MATVEC_ROWS, MATVECS, NUM_SCALARS, RR_LAST, cg_kernels
 
 from .errors import ModelError
 
@@ -71,13 +70,13 @@ class FusedCG:
         node_offsets, robot = m.robot_nodes()
         self.num_robots = len(node_offsets) - 1
         self.node_robot = wp.array(robot, dtype=wp.int32, device=dev)
-        if matvec == MATVEC_BLOCKS:  # the robot of each nonzero block (its row's)
-            self.nonzero_robot = wp.array(robot[m.block_row.numpy()], dtype=wp.int32, device=dev)
-        if matvec == MATVEC_UPPER:  # the blocks on or above the diagonal, in storage order, and their robots
+        if matvec != MATVEC_ROWS:  # the blocks of cg_matvec_blocks (all, or those on or above the diagonal)
             rows = m.block_row.numpy()
-            upper = np.flatnonzero(m.columns_np[:len(rows)] >= rows).astype(np.int32)
-            self.upper = wp.array(upper, dtype=wp.int32, device=dev)
-            self.upper_robot = wp.array(robot[rows[upper]], dtype=wp.int32, device=dev)
+            items = np.arange(len(rows)) if matvec == MATVEC_BLOCKS else np.flatnonzero(m.columns_np[:len(rows)] >= rows)
+            self.num_items = len(items)
+            self.item_robot = wp.array(robot[rows[items]], dtype=wp.int32, device=dev)
+            # the list is read for MATVEC_UPPER only: with MATVEC_BLOCKS the block is the thread's own index
+            self.items = wp.array(items if matvec != MATVEC_BLOCKS else [0], dtype=wp.int32, device=dev)
         self.robot_start = wp.array(node_offsets[:-1].astype(np.int32), dtype=wp.int32, device=dev)
         io = self.P.fused_buffers()  # the product's input and output, in the preconditioner's layout
         layout = self.P.fused_layout
@@ -121,17 +120,11 @@ class FusedCG:
     def _matvec(self):
         m = self.model
         A = m.A
-        if self.matvec == MATVEC_BLOCKS:
-            self._launch_nodes("cg_matvec_blocks", [m.block_row, A.columns, A.values, self.PA, self.Y, self.PB,
-                                                    self.YB, self.r,
-                                                    self.w, self.nonzero_robot, self.S, self.F, self.condition,
-                                                    self.max_iterations, self.num_robots, m.nnzb], items=m.nnzb)
-            return
-        if self.matvec == MATVEC_UPPER:
-            self._launch_nodes("cg_matvec_upper", [self.upper, m.block_row, A.columns, A.values, self.PA, self.Y,
-                                                   self.PB, self.YB, self.r, self.w, self.upper_robot, self.S,
-                                                   self.F, self.condition, self.max_iterations, self.num_robots,
-                                                   self.upper.shape[0]], items=self.upper.shape[0])
+        if self.matvec != MATVEC_ROWS:
+            self._launch_nodes("cg_matvec_blocks", [self.items, m.block_row, A.columns, A.values, self.PA, self.Y,
+                                                    self.PB, self.YB, self.r, self.w, self.item_robot, self.S,
+                                                    self.F, self.condition, self.max_iterations, self.num_robots,
+                                                    self.num_items], items=self.num_items)
             return
         self._launch_nodes("cg_matvec", [A.offsets, A.columns, A.values, self.PA, self.Y, self.PB, self.YB,
                                          self.r, self.w,
