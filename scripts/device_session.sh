@@ -11,15 +11,19 @@
 # with --equilibrium-cache .gpu/eq solves them once, 8 min on this CPU); the shared trunk mesh in
 # .shared/meshes (cp -r ../shared/meshes/softrobots-trunk .shared/meshes/). The Warp kernel cache
 # comes back as $OUT/kcache.tar.xz: keep it as .gpu/kcache.tar.xz for the next run (no recompiles
-# of unchanged kernels; each tile shape of the gemm takes ~40 s to compile on an H100).
+# of unchanged kernels; each tile shape of the gemm takes ~40 s to compile on an H100). A fresh
+# cache can be compiled here, with no GPU, for the plans' kernels: scripts/precompile_cuda.py
+# --cache DIR --out .gpu/kcache.tar.xz (sm_90 CUBIN, what Warp loads on the lent H100s and H200s).
 #
 # Plans, each ending well inside a 600 s call (T* override the timeouts, in seconds):
-#   full   the batch's products (hodlr, gemm; split and unsplit), each launch alone, the 20k and
-#          100k-tet trunks, the gather assembly and the upper matvec end to end, the float32 batch
-#   short  the batch's products, each launch alone, the large trunks
+#   full   the 20k and 100k-tet trunks (the scaling target), the batch's products (hodlr, gemm;
+#          split and unsplit), each launch alone, the gather assembly and the upper matvec end to
+#          end, the float32 batch
+#   short  the large trunks, the batch's products, each launch alone
 #   last   the batch's two products end to end, each launch alone
 #   tests  the device-parametrised tests never run on a GPU, the two-level preconditioner on the
 #          large trunks
+#   all    full, then tests in the time left of a 570 s call (ALL_S overrides the 570)
 set -o pipefail
 plan=${1:-full}
 mkdir -p /tmp/site /tmp/wcache
@@ -49,27 +53,32 @@ large() {  # $1: extra options
         --dtypes float64 --solvers fused-cg --initial-guess projection --steps 3 --equilibrium-cache $E $1 \
         --json "$OUT/large${2:-}.json" 2>&1 | tee "$OUT/large${2:-}.log"
 }
+tests() {  # $1: seconds for the tests
+    timeout "$1" python3 -m pytest -v -p no:cacheprovider -k cuda tests/test_hodlr.py tests/test_assembly.py \
+        tests/test_preconditioner.py tests/test_fem.py tests/test_cable.py tests/test_dynamics.py \
+        tests/test_feedback.py tests/test_fused_cg.py 2>&1 | tee "$OUT/tests.log"
+}
 case "$plan" in
-    full)
+    full|all)
+        large "--single-products -"
         batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
         breakdown
-        large "--single-products -"
         timeout "${T4:-95}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm \
             --gemm 64x64x32:128:float32 --assembly gather --cg-matvec rows upper --steps 10 2>&1 | tee "$OUT/batch64g.log"
         timeout "${T5:-75}" python3 scripts/bench_gpu.py $B --dtypes float32 --products hodlr gemm \
-            --gemm 64x64x32:128 --assembly gather --steps 10 2>&1 | tee "$OUT/batch32.log" ;;
+            --gemm 64x64x32:128 --assembly gather --steps 10 2>&1 | tee "$OUT/batch32.log"
+        left=$(( ${ALL_S:-570} - SECONDS ))
+        if [ "$plan" = all ] && [ "$left" -gt 60 ]; then echo "# tests in the $left s left"; tests "$left"; fi ;;
     short)
+        T3=${T3:-90} large "--single-products -"
         T1=${T1:-150} batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
-        T2=${T2:-75} breakdown
-        T3=${T3:-90} large "--single-products -" ;;
+        T2=${T2:-75} breakdown ;;
     last)
         T1=${T1:-110} batch_products 5 "64x64x32:128:float32"
         T2=${T2:-60} breakdown ;;
     tests)
-        timeout "${T1:-300}" python3 -m pytest -v -p no:cacheprovider -k cuda tests/test_hodlr.py tests/test_assembly.py \
-            tests/test_preconditioner.py tests/test_fem.py tests/test_cable.py tests/test_dynamics.py \
-            tests/test_feedback.py tests/test_fused_cg.py 2>&1 | tee "$OUT/tests.log"
+        tests "${T1:-300}"
         T3=${T3:-200} large "--single-products --two-level 64" -twolevel ;;
-    *) echo "unknown plan $plan: full, short, last or tests" >&2; exit 2 ;;
+    *) echo "unknown plan $plan: full, all, short, last or tests" >&2; exit 2 ;;
 esac
-tar cf - -C /tmp/wcache . | xz -T8 -6 > "$OUT/kcache.tar.xz" && ls -la "$OUT/kcache.tar.xz"
+tar cf - --exclude=./1.20.1/lto -C /tmp/wcache . | xz -T8 -6 > "$OUT/kcache.tar.xz" && ls -la "$OUT/kcache.tar.xz"
