@@ -1,0 +1,16 @@
+"""Warp kernels of warpsoft, one factory module per concept (fem, cable, cg, guess, precond,
+controller); each factory makes its kernels for a scalar type and shape options.
+
+Every kernel here is declared with `kernel` below: a Warp module of its own, so that a new variant
+(scalar type, tile shape, matrix product) compiles alone instead of rehashing the module of its
+whole file, and no backward (adjoint) pass, since warpsoft differentiates nothing through Warp. The
+adjoint would double or quintuple the compile time: the corotated force kernel (float64) takes 50 s
+to compile for CUDA sm_90 with it and 10 s without, 14 s and 8 s for the CPU (2026-12-17, 2 cores).
+"""
+import warp as wp
+
+
+def kernel(**options):
+    """`wp.kernel` with module="unique" and enable_backward=False; `options` go to wp.kernel too
+    (module_options, say)."""
+    return wp.kernel(module="unique", enable_backward=False, **options)

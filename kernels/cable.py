@@ -12,6 +12,8 @@ import functools
 
 import warp as wp
 
+from kernels import kernel
+
 
 @functools.lru_cache(maxsize=None)
 def cable_kernels(scalar):
@@ -45,7 +47,7 @@ def cable_kernels(scalar):
             for k in range(4):
                 wp.atomic_add(f, point_nodes[p, k], w[k] * force)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cable_forces(
         x: wp.array(dtype=vec3),
         seg_a: wp.array(dtype=wp.int32),
@@ -74,7 +76,7 @@ def cable_kernels(scalar):
             scatter(f, a, u * t, point_nodes, point_weights)
             scatter(f, b, -u * t, point_nodes, point_weights)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def actuation_columns(
         x: wp.array(dtype=vec3),
         seg_a: wp.array(dtype=wp.int32),

@@ -37,6 +37,7 @@ import functools
 
 import warp as wp
 
+from kernels import kernel
 from kernels.fem import fem_kernels
 
 GAMMA, DELTA, GAMMA_OLD, ALPHA_OLD, ALPHA_NEW, RR, BB, RR_LAST = range(8)
@@ -173,7 +174,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
         if wp.static(layout == LAYOUT_NODES):
             inp_nodes[p] = wp.transpose(R) * r
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cg_reset(S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), num_robots: int):
         # one thread per robot: zero its scalars and flag, and the counters
         b = wp.tid()
@@ -184,7 +185,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
             for c in range(3):
                 F[num_robots + c] = 0
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cg_init(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33),
                 rhs: wp.array(dtype=vec3), x: wp.array(dtype=vec3), PA: wp.array(dtype=mat33),
                 r: wp.array(dtype=vec3), y: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
@@ -210,7 +211,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
         robot_add(S, b, BB, uniform, bb, lane)
         robot_add(S, b, RR, uniform, rr, lane)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cg_update(PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33),
                   YB: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
                   x: wp.array(dtype=vec3), r: wp.array(dtype=vec3), pv: wp.array(dtype=vec3),
@@ -254,12 +255,12 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
             write_input(p, PA[p], rp, nodes_per_robot, groups, inp_flat, inp_nodes)
         robot_add(S, b, RR, uniform, rr, lane)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cg_robot_step(S: wp.array2d(dtype=scalar), F: wp.array(dtype=wp.int32), tol_sq: scalar, num_robots: int):
         # robot_step for preconditioners whose product does not take it (one thread per robot)
         robot_step(wp.tid(), S, F, tol_sq, num_robots)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cg_matvec(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                   values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33), Y: wp.array(dtype=vec3),
                   PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3),
@@ -287,7 +288,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
         if p == 0:
             loop_test(F, cond, max_iterations, num_robots)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cg_matvec_blocks(items: wp.array(dtype=wp.int32), block_row: wp.array(dtype=wp.int32),
                          columns: wp.array(dtype=wp.int32), values: wp.array(dtype=mat33), PA: wp.array(dtype=mat33),
                          Y: wp.array(dtype=vec3), PB: wp.array(dtype=mat33), YB: wp.array(dtype=vec3),
@@ -324,7 +325,7 @@ def cg_kernels(scalar, layout, robots_per_group, matvec=MATVEC_ROWS, two_terms=F
         if q == 0:
             loop_test(F, cond, max_iterations, num_robots)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def cg_count(F: wp.array(dtype=wp.int32), num_robots: int, counts: wp.array(dtype=wp.int64)):
         # after a solve (one thread per robot): counts[0] += iterations, counts[1] += robots not converged
         b = wp.tid()

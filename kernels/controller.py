@@ -12,12 +12,14 @@ import functools
 
 import warp as wp
 
+from kernels import kernel
+
 
 @functools.lru_cache(maxsize=None)
 def controller_kernels(scalar):
     vec3 = wp.types.vector(3, scalar)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def reduced_state(
         v: wp.array(dtype=vec3),
         q: wp.array(dtype=vec3),
@@ -46,7 +48,7 @@ def controller_kernels(scalar):
                 s += Wd[i, kd] * (q[node][a] + h * v[node][a] - q_eq[node][a])
         wp.atomic_add(xi, k, s)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def feedback_tensions(
         xi: wp.array(dtype=scalar),
         L: wp.array2d(dtype=scalar),
@@ -75,7 +77,7 @@ def controller_kernels(scalar):
             wp.atomic_add(saturated_count, c, 1)
 
     # ---- the implicit feedback's Woodbury solve on the device (warpsoft.feedback)
-    @wp.kernel(module="unique")
+    @kernel()
     def scale_free_columns(U: wp.array2d(dtype=vec3), fixed: wp.array(dtype=wp.int32), h: scalar):
         """U[c, i] <- h U[c, i] on free nodes, 0 on fixed ones (launch dims (m, N))."""
         c, i = wp.tid()
@@ -84,7 +86,7 @@ def controller_kernels(scalar):
         else:
             U[c, i] = h * U[c, i]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def gain_dot(Gv: wp.array2d(dtype=scalar), Gd: wp.array2d(dtype=scalar), h: scalar,
                  saturated: wp.array(dtype=wp.int32), x: wp.array(dtype=vec3), chunk: int,
                  out: wp.array(dtype=scalar), offset: int):
@@ -101,7 +103,7 @@ def controller_kernels(scalar):
             s += (Gv[c, j] + h * Gd[c, j]) * x[j // 3][j % 3]
         wp.atomic_add(out, offset + c, s)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def woodbury_weights(GY: wp.array(dtype=scalar), Gx: wp.array(dtype=scalar), m: int,
                          work: wp.array2d(dtype=scalar), w: wp.array(dtype=scalar)):
         """w = (I - G Y)^{-1} G x0 by Gaussian elimination with partial pivoting (one thread);
@@ -135,7 +137,7 @@ def controller_kernels(scalar):
                 s -= work[r, c] * w[c]
             w[r] = s / work[r, r]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def woodbury_update(Y: wp.array2d(dtype=vec3), w: wp.array(dtype=scalar), m: int, dv: wp.array(dtype=vec3)):
         """dv_i += sum_k w_k Y[k, i] (one thread per node)."""
         i = wp.tid()
@@ -144,7 +146,7 @@ def controller_kernels(scalar):
             s = s + w[k] * Y[k, i]
         dv[i] = s
 
-    @wp.kernel(module="unique")
+    @kernel()
     def add_vectors(a: wp.array(dtype=scalar), b: wp.array(dtype=scalar), out: wp.array(dtype=scalar)):
         c = wp.tid()
         out[c] = a[c] + b[c]

@@ -21,6 +21,8 @@ import functools
 
 import warp as wp
 
+from kernels import kernel
+
 
 @functools.lru_cache(maxsize=None)
 def fem_kernels(scalar):
@@ -120,7 +122,7 @@ def fem_kernels(scalar):
             return wp.identity(3, scalar)
         return mat33()
 
-    @wp.kernel(module="unique")
+    @kernel()
     def corotated_forces(
         x: wp.array(dtype=vec3),
         w: wp.array(dtype=vec3),
@@ -171,7 +173,7 @@ def fem_kernels(scalar):
                     K0 = rest_block(B, V, m, l, j, k)
                     wp.atomic_add(blocks, block_index[e, j * 4 + k], k_scale * (R * K0 * wp.transpose(R)))
 
-    @wp.kernel(module="unique")
+    @kernel()
     def gather_blocks(
         mass_blocks: wp.array(dtype=mat33),
         c_mass: scalar,
@@ -208,7 +210,7 @@ def fem_kernels(scalar):
             acc = fixed_block(r, col)
         blocks[b] = acc
 
-    @wp.kernel(module="unique")
+    @kernel()
     def tangent_blocks(
         x: wp.array(dtype=vec3),
         tets: wp.array2d(dtype=wp.int32),
@@ -256,12 +258,12 @@ def fem_kernels(scalar):
                         blk[a, b] = col[a]
                     wp.atomic_add(blocks, block_index[e, j * 4 + k], blk)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def set_scaled(src: wp.array(dtype=mat33), c: scalar, dst: wp.array(dtype=mat33)):
         i = wp.tid()
         dst[i] = c * src[i]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def project_fixed_blocks(
         block_row: wp.array(dtype=wp.int32),
         block_col: wp.array(dtype=wp.int32),
@@ -275,12 +277,12 @@ def fem_kernels(scalar):
         if touches_fixed(r, c, fixed):
             blocks[b] = fixed_block(r, c)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def lumped_mass_times(mass: wp.array(dtype=scalar), v: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
         i = wp.tid()
         out[i] = mass[i] * v[i]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def step_rhs(
         f_el: wp.array(dtype=vec3),
         f_ext: wp.array(dtype=vec3),
@@ -300,7 +302,7 @@ def fem_kernels(scalar):
         else:
             rhs[i] = h * (f_el[i] + f_ext[i] + f_cable[i] - alpha * Mv[i] - Kw[i]) - (Mv[i] - Mv_n[i])
 
-    @wp.kernel(module="unique")
+    @kernel()
     def damping_work_vector(
         v: wp.array(dtype=vec3),
         q_n: wp.array(dtype=vec3),
@@ -313,7 +315,7 @@ def fem_kernels(scalar):
         i = wp.tid()
         out[i] = beta * v[i] + (q_n[i] + h * v[i] - y[i])
 
-    @wp.kernel(module="unique")
+    @kernel()
     def update_state(
         v_k: wp.array(dtype=vec3),
         dv: wp.array(dtype=vec3),
@@ -330,7 +332,7 @@ def fem_kernels(scalar):
         v_out[i] = vi
         q_out[i] = q_n[i] + h * vi
 
-    @wp.kernel(module="unique")
+    @kernel()
     def check_finite(v: wp.array(dtype=vec3), limit: scalar, step: wp.array(dtype=wp.int32),
                      flag: wp.array(dtype=wp.int32)):
         """flag[0] <- the first step (the device step counter step[0]) at which a velocity is NaN
@@ -340,14 +342,14 @@ def fem_kernels(scalar):
         if not (s <= limit):
             wp.atomic_min(flag, 0, step[0])
 
-    @wp.kernel(module="unique")
+    @kernel()
     def advance_step(step: wp.array(dtype=wp.int32)):
         # step[0]: steps since reset_counter; step[1]: solutions since reset_history (capped, never
         # overflowing; the guesses read min(step[1], solutions they use))
         step[0] = step[0] + 1
         step[1] = wp.min(step[1] + 1, 1 << 30)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def extrapolate_guess(dv: wp.array(dtype=vec3), dv_1: wp.array(dtype=vec3), dv_2: wp.array(dtype=vec3),
                           order: int, step: wp.array(dtype=wp.int32)):
         # one thread per node: the next solve's initial guess from the last solutions s_n (in dv),

@@ -25,6 +25,7 @@ import functools
 
 import warp as wp
 
+from kernels import kernel
 from kernels.cg import robot_add_func, thread_item
 from kernels.fem import fem_kernels
 
@@ -44,7 +45,7 @@ def projection_kernels(scalar, history):
         # position of (c, d), c <= d, in the row-major upper triangle
         return c * K - c * (c - 1) // 2 + (d - c)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def record_solution(x: wp.array(dtype=vec3), D: wp.array2d(dtype=vec3)):
         # one thread per node: D <- the backward differences with x as the newest solution
         i = wp.tid()
@@ -57,7 +58,7 @@ def projection_kernels(scalar, history):
             D[j, i] = new
             old = older
 
-    @wp.kernel(module="unique", module_options={"max_unroll": max(16, NS)})
+    @kernel(module_options={"max_unroll": max(16, NS)})
     def projection_gram(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                         values: wp.array(dtype=fk["mat33"]), D: wp.array2d(dtype=vec3), b: wp.array(dtype=vec3),
                         node_robot: wp.array(dtype=wp.int32), step: wp.array(dtype=wp.int32), num_nodes: int,
@@ -93,7 +94,7 @@ def projection_kernels(scalar, history):
                 sb = wp.dot(dc, wp.vec3d(b[p]))
             sum_add(sums, r, K * (K + 1) // 2 + c, uniform, sb, lane)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def projection_solve(sums: wp.array2d(dtype=wp.float64), step: wp.array(dtype=wp.int32), drop: wp.float64,
                          L: wp.array3d(dtype=wp.float64), coef: wp.array2d(dtype=wp.float64)):
         # one thread per robot r: coef = (D^T A D)^{-1} D^T b over the kept columns (Cholesky
@@ -134,7 +135,7 @@ def projection_kernels(scalar, history):
                     c = c - L[r, m, j] * coef[r, m]
                 coef[r, j] = c / L[r, j, j]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def projection_combine(D: wp.array2d(dtype=vec3), coef: wp.array2d(dtype=wp.float64),
                            node_robot: wp.array(dtype=wp.int32), robot_start: wp.array(dtype=wp.int32),
                            step: wp.array(dtype=wp.int32), x: wp.array(dtype=vec3),

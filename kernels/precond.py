@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
+from kernels import kernel
 from kernels.cg import group_robot_step_func, robot_step_func
 from kernels.fem import fem_kernels
 
@@ -33,7 +34,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
     RB = int(robots_per_thread)
     robot_step = robot_step_func(scalar)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def accumulate_rotations(tets: wp.array2d(dtype=wp.int32), weight: wp.array(dtype=scalar),
                              rot: wp.array(dtype=mat33), acc: wp.array(dtype=mat33)):
         # one thread per tetrahedron: acc_i += w_e R_e for its four nodes (w_e: volume / mean volume)
@@ -42,7 +43,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         for j in range(4):
             wp.atomic_add(acc, tets[e, j], w)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def nodal_rotations(acc: wp.array(dtype=mat33), iterations: int, out: wp.array(dtype=mat33)):
         # one thread per node: R_i = polar factor of sum_e V_e R_e
         i = wp.tid()
@@ -58,7 +59,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
             return rx
         return rx + beta * y[p]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def rotate_transpose(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), nodes_per_robot: int,
                          groups: int, out: wp.array(dtype=scalar)):
         # one thread per node p of the batch (robot b, node a): y = R_p^T x_p, stored DOF-major,
@@ -75,20 +76,20 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         for c in range(3):
             out[((3 * a + c) * groups + g) * RB + k] = y[c]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def rotate_transpose_nodes(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
         # out_i = R_i^T x_i (one thread per node; the gemm product's input, robot-major)
         i = wp.tid()
         out[i] = wp.transpose(R[i]) * x[i]
 
-    @wp.kernel(module="unique")
+    @kernel()
     def rotate_axpby(R: wp.array(dtype=mat33), x: wp.array(dtype=vec3), y: wp.array(dtype=vec3),
                      alpha: scalar, beta: scalar, z: wp.array(dtype=vec3)):
         # z_i = alpha R_i x_i + beta y_i
         i = wp.tid()
         z[i] = rotated_axpby(R[i], x[i], alpha, beta, y, i)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def two_level_axpby(D: wp.array(dtype=mat33), r: wp.array(dtype=vec3), R: wp.array(dtype=mat33),
                         x: wp.array(dtype=vec3), y: wp.array(dtype=vec3), alpha: scalar, beta: scalar,
                         z: wp.array(dtype=vec3)):
@@ -96,7 +97,7 @@ def precond_kernels(scalar, pscalar, robots_per_thread):
         i = wp.tid()
         z[i] = rotated_axpby(R[i], x[i], alpha, beta, y, i) + alpha * (D[i] * r[i])
 
-    @wp.kernel(module="unique")
+    @kernel()
     def dense_apply(P: wp.array2d(dtype=pscalar), x: wp.array(dtype=vecRB), n: int, chunk: int,
                     groups: int, num_robots: int, out: wp.array(dtype=scalar), cg_S: wp.array2d(dtype=scalar),
                     cg_F: wp.array(dtype=wp.int32), cg_tol_sq: scalar, cg_step: int):
@@ -168,7 +169,7 @@ def packed_symmetric_kernel(scalar, pscalar, robots_per_thread, block, stage_x=F
 
     add_to_group = _group_add_func(scalar, RB)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def packed_symmetric_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
                                block_col: wp.array(dtype=wp.int32), x: wp.array(dtype=vecRB), n: int,
                                groups: int, num_robots: int, out: wp.array(dtype=scalar),
@@ -201,7 +202,7 @@ def _packed_staged_kernel(scalar, pscalar, RB, T):
 
     add_to_group = _group_add_func(scalar, RB)
 
-    @wp.kernel(module="unique", module_options={"max_unroll": T * RB})
+    @kernel(module_options={"max_unroll": T * RB})
     def packed_staged_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
                             block_col: wp.array(dtype=wp.int32), x: wp.array2d(dtype=scalar), n: int,
                             groups: int, num_robots: int, out: wp.array(dtype=scalar),
@@ -241,7 +242,7 @@ def _packed_grouped_kernel(scalar, pscalar, RB, T, W):
 
     add_to_group = _group_add_func(scalar, RB)
 
-    @wp.kernel(module="unique", module_options={"max_unroll": T * RB})
+    @kernel(module_options={"max_unroll": T * RB})
     def packed_grouped_apply(Pb: wp.array2d(dtype=pscalar), block_row: wp.array(dtype=wp.int32),
                              block_col: wp.array(dtype=wp.int32), x: wp.array(dtype=vecRB), n: int,
                              groups: int, num_robots: int, out: wp.array(dtype=scalar),
@@ -324,13 +325,13 @@ def tile_gemm_kernel(scalar, tile_m, tile_n, tile_k, precision="default", split_
     tile_product = tile_product_func(scalar, TM, TN, TK, precision)
 
     if SK == 1:
-        @wp.kernel(module="unique")
+        @kernel()
         def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
                       C: wp.array2d(dtype=scalar)):
             i, j = wp.tid()
             wp.tile_store(C, tile_product(A, B, i * TM, 0, 0, j * TN, k_tiles), offset=(i * TM, j * TN))
     else:
-        @wp.kernel(module="unique")
+        @kernel()
         def tile_gemm(A: wp.array2d(dtype=scalar), B: wp.array2d(dtype=scalar), k_tiles: int,
                       C: wp.array2d(dtype=scalar)):
             i, j, s = wp.tid()
@@ -346,7 +347,7 @@ def gather_columns_kernel(scalar):
     """dst[b, i] = src[b, index[i]] (launch dims (rows, columns)): a permutation of the columns of
     the robots' rows, into and out of the HODLR form's DOF order."""
 
-    @wp.kernel(module="unique")
+    @kernel()
     def gather_columns(src: wp.array2d(dtype=scalar), index: wp.array(dtype=wp.int32),
                        dst: wp.array2d(dtype=scalar)):
         b, i = wp.tid()
@@ -369,7 +370,7 @@ def grouped_gemm_kernel(scalar, tile_m, tile_n, tile_k):
     TM, TN = int(tile_m), int(tile_n)
     tile_product = tile_product_func(scalar, tile_m, tile_n, tile_k)
 
-    @wp.kernel(module="unique")
+    @kernel()
     def grouped_gemm(A: wp.array2d(dtype=scalar), a_col: wp.array(dtype=wp.int32), B: wp.array2d(dtype=scalar),
                      b_row: wp.array(dtype=wp.int32), k_tiles: wp.array(dtype=wp.int32),
                      C: wp.array2d(dtype=scalar), c_col: wp.array(dtype=wp.int32)):
@@ -408,7 +409,7 @@ def row_dot_kernel(scalar):
     The two-level preconditioner's restriction V^T (R^T r) for few robots, where a tile gemm would
     leave the inner dimension (all DOFs of a robot) to one thread block."""
 
-    @wp.kernel(module="unique")
+    @kernel()
     def row_dot(W: wp.array2d(dtype=scalar), X: wp.array2d(dtype=scalar), C: wp.array2d(dtype=scalar)):
         j, b, lane = wp.tid()
         acc = scalar(0.0)
@@ -421,7 +422,7 @@ def row_dot_kernel(scalar):
     return row_dot
 
 
-@wp.kernel(module="unique")
+@kernel()
 def cast_copy(src: wp.array(dtype=Any), dst: wp.array(dtype=Any)):
     """dst_i = src_i in dst's scalar type (one thread per entry): the gemm product's rows to and
     from the stored inverse's type."""
@@ -429,14 +430,14 @@ def cast_copy(src: wp.array(dtype=Any), dst: wp.array(dtype=Any)):
     dst[i] = dst.dtype(src[i])
 
 
-@wp.kernel(module="unique")
+@kernel()
 def invert_diagonal_blocks(values: wp.array(dtype=Any), diag: wp.array(dtype=wp.int32), out: wp.array(dtype=Any)):
     """Block Jacobi: out_i = inverse of the diagonal block values[diag[i]] (one thread per node)."""
     i = wp.tid()
     out[i] = wp.inverse(values[diag[i]])
 
 
-@wp.kernel(module="unique")
+@kernel()
 def count_solve(its: wp.array(dtype=int), r_norm_sq: wp.array(dtype=Any), atol_sq: wp.array(dtype=Any),
                 counts: wp.array(dtype=wp.int64)):
     """After a device-side CG solve (one thread per robot): counts[0] += its iterations,
