@@ -21,6 +21,7 @@
 #          end, the float32 batch
 #   short  the large trunks, the batch's products, each launch alone
 #   last   the batch's two products end to end, each launch alone
+#   large  the large trunks alone (the scaling target), for a call of ~2 minutes
 #   tests  the device-parametrised tests never run on a GPU, the two-level preconditioner on the
 #          large trunks
 #   all    full, then tests in the time left of a 570 s call (ALL_S overrides the 570)
@@ -73,12 +74,14 @@ case "$plan" in
         T3=${T3:-90} large "--single-products -"
         T1=${T1:-150} batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
         T2=${T2:-75} breakdown ;;
+    large)
+        T3=${T3:-90} large "--single-products -" ;;
     last)
         T1=${T1:-110} batch_products 5 "64x64x32:128:float32"
         T2=${T2:-60} breakdown ;;
     tests)
         tests "${T1:-300}"
         T3=${T3:-200} large "--single-products --two-level 64" -twolevel ;;
-    *) echo "unknown plan $plan: full, all, short, last or tests" >&2; exit 2 ;;
+    *) echo "unknown plan $plan: full, all, short, last, large or tests" >&2; exit 2 ;;
 esac
 tar cf - --exclude=./1.20.1/lto -C /tmp/wcache . | xz -T8 -6 > "$OUT/kcache.tar.xz" && ls -la "$OUT/kcache.tar.xz"
