@@ -8,8 +8,15 @@ Scenarios (the cable tensions u(t) [N]): "constant", 0.05 N per cable from t = 0
 single-robot case); "sine", cable 0 at 0.1 (1 + sin(2 pi 2 t)); "jumps", every cable drawn
 anew in [0, 0.2] every 5 steps (a motion the history predicts badly).
 
+With `--batch B` (B > 1) the trunk is copied B times into one block-diagonal system, as in
+bench_gpu's batches: scenario "constant" then draws each cable's tension once, uniform in
+[0, 0.1] N, and the count is the batch's (its CG runs until its slowest robot converges), with
+the rotated rest inverse's batch product ("auto") and the inverse stored in the state's type
+(bench_gpu's batch default). `--warmup` and `--steps` choose the window:
+bench_gpu times steps 4-8 or 4-13 after the pull starts (3 warm-up steps).
+
     python scripts/bench_initial_guess.py [--sizes 700 1550] [--dtypes float64 float32]
-        [--scenarios constant sine jumps] [--equilibrium-cache .gpu/eq]
+        [--scenarios constant sine jumps] [--batch B] [--warmup 3] [--equilibrium-cache .gpu/eq]
 """
 from __future__ import annotations
 
@@ -18,15 +25,19 @@ import argparse
 import numpy as np
 
 import warpsoft as ws
+from warpsoft.batch import batch
 
 from bench_gpu import equilibrium_positions, robot_for
 
 GUESSES = ("zero", "previous", "linear", "quadratic", "projection")
 
 
-def tensions(scenario, num_cables, step, dt=0.01):
-    """The cable tensions [N] of `scenario` at step `step` (see the module docstring)."""
+def tensions(scenario, num_cables, step, dt=0.01, robots=1):
+    """The cable tensions [N] of `scenario` at step `step` (see the module docstring); `num_cables`
+    of the whole batch when `robots` > 1."""
     if scenario == "constant":
+        if robots > 1:
+            return np.random.default_rng(robots).uniform(0.0, 0.1, num_cables)
         return np.full(num_cables, 0.05)
     if scenario == "sine":
         u = np.zeros(num_cables)
@@ -37,15 +48,19 @@ def tensions(scenario, num_cables, step, dt=0.01):
     raise ValueError(f"unknown scenario {scenario!r}")
 
 
-def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6, scenario="constant"):
+def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6, scenario="constant", robots=1):
+    opts = dict(preconditioner_product="packed")
+    if robots > 1:  # bench_gpu's batch default: the batch product, the inverse stored in the state's type
+        robot, layout = batch([robot] * robots)
+        q_eq = layout.join([q_eq] * robots)
+        opts = dict(preconditioner_product="auto", preconditioner_storage=dtype)
     sim = ws.Simulator(robot, dt=0.01, dtype=dtype, linear_solver="fused-cg", tol=tol,
-                       preconditioner="rotated-rest-inverse", preconditioner_product="packed",
-                       initial_guess=guess, initial_positions=q_eq)
+                       preconditioner="rotated-rest-inverse", initial_guess=guess, initial_positions=q_eq, **opts)
     for k in range(warmup):
-        sim.step(tensions(scenario, robot.num_cables, k))
+        sim.step(tensions(scenario, robot.num_cables, k, robots=robots))
     i0 = sim.solver.total_iterations
     for k in range(warmup, warmup + steps):
-        sim.step(tensions(scenario, robot.num_cables, k))
+        sim.step(tensions(scenario, robot.num_cables, k, robots=robots))
     return (sim.solver.total_iterations - i0) / steps
 
 
@@ -54,10 +69,13 @@ def main(argv=None):
     ap.add_argument("--sizes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
     ap.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--warmup", type=int, default=3, help="steps before the counted ones")
+    ap.add_argument("--batch", type=int, default=1, help="robots in one block-diagonal system")
     ap.add_argument("--scenarios", nargs="*", default=["constant"], choices=["constant", "sine", "jumps"])
     ap.add_argument("--guesses", nargs="*", default=list(GUESSES), choices=list(GUESSES))
     ap.add_argument("--equilibrium-cache", default=None)
     a = ap.parse_args(argv)
+    print(f"# CG iterations per step, mean over steps {a.warmup + 1}-{a.warmup + a.steps}, batch of {a.batch}")
     print("| trunk | nodes | scenario | dtype | " + " | ".join(a.guesses) + " |")
     print("| --- | --- | --- | --- | " + " | ".join("---" for _ in a.guesses) + " |")
     for key in a.sizes:
@@ -65,7 +83,8 @@ def main(argv=None):
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         for scenario in a.scenarios:
             for dtype in a.dtypes:
-                its = [iterations_per_step(robot, q_eq, dtype, g, a.steps, scenario=scenario) for g in a.guesses]
+                its = [iterations_per_step(robot, q_eq, dtype, g, a.steps, a.warmup, scenario=scenario, robots=a.batch)
+                       for g in a.guesses]
                 print(f"| ~{key} | {robot.num_nodes} | {scenario} | {dtype} | " + " | ".join(f"{x:.1f}" for x in its)
                       + " |", flush=True)
 
