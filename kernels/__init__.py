@@ -4,8 +4,9 @@ controller); each factory makes its kernels for a scalar type and shape options.
 Every kernel here is declared with `kernel` below: a Warp module of its own, so that a new variant
 (scalar type, tile shape, matrix product) compiles alone instead of rehashing the module of its
 whole file, and no backward (adjoint) pass, since warpsoft differentiates nothing through Warp. The
-adjoint would double or quintuple the compile time: the corotated force kernel (float64) takes 50 s
-to compile for CUDA sm_90 with it and 10 s without, 14 s and 8 s for the CPU (2026-12-17, 2 cores).
+adjoint multiplied the compile time: the corotated force kernel (float64) took 54 s to compile for
+CUDA sm_90 with it and 10 s without (scripts/precompile_cuda.py's table, 2026-12-17, a 2-core CPU;
+BENCHMARKS.md).
 """
 import warp as wp
 

@@ -54,7 +54,7 @@ large() {  # $1: extra options
         --dtypes float64 --solvers fused-cg --initial-guess projection --steps 3 --equilibrium-cache $E $1 \
         --json "$OUT/large${2:-}.json" 2>&1 | tee "$OUT/large${2:-}.log"
 }
-tests() {  # $1: seconds for the tests
+tests() {  # $1: seconds for the tests; precompile_cuda.py's TEST_FILES are these files
     timeout "$1" python3 -m pytest -v -p no:cacheprovider -k cuda tests/test_hodlr.py tests/test_assembly.py \
         tests/test_preconditioner.py tests/test_fem.py tests/test_cable.py tests/test_dynamics.py \
         tests/test_feedback.py tests/test_fused_cg.py 2>&1 | tee "$OUT/tests.log"

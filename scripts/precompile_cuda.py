@@ -38,7 +38,7 @@ import bench_cg_breakdown
 from bench_gpu import equilibrium_positions, gemm_options, robot_for
 
 
-# the test files of device_session.sh's "tests" plan
+# the test files of device_session.sh's "tests" plan (its tests(): keep the two lists the same)
 TEST_FILES = ["tests/test_hodlr.py", "tests/test_assembly.py", "tests/test_preconditioner.py", "tests/test_fem.py",
               "tests/test_cable.py", "tests/test_dynamics.py", "tests/test_feedback.py", "tests/test_fused_cg.py"]
 
@@ -111,10 +111,10 @@ def stage_batch(a, robot, q_eq, dtype, specs, products, assemblies, matvecs):
                           file=sys.stderr, flush=True)
 
 
-def stage_single(robot, q_eq, dtype, preconditioner="block-jacobi", **opts):
-    """One robot with the fused CG (the large trunks' runs use the same kernels as this one)."""
+def stage_single(robot, q_eq, dtype):
+    """One robot with the fused CG and block Jacobi (the large trunks' runs use the same kernels)."""
     sim = ws.Simulator(robot, dt=0.01, device="cpu", dtype=dtype, tol=1e-6, linear_solver="fused-cg",
-                       preconditioner=preconditioner, initial_guess="projection", initial_positions=q_eq, **opts)
+                       preconditioner="block-jacobi", initial_guess="projection", initial_positions=q_eq)
     step_both_ways(sim, np.full(robot.num_cables, 0.05))
 
 
@@ -181,14 +181,15 @@ def write_cache(cache, out):
     """`cache`'s CUDA modules (the folders holding a .cubin) as a .tar.xz at `out`; the CPU modules
     and the cuBLASDx LTO objects the cubins were linked from are left out (the GPU run needs none)."""
     root = pathlib.Path(cache)
-    folders = sorted(str(d.parent.relative_to(root)) for d in root.glob("*/wp_*/*.cubin"))
+    folders = sorted({str(d.parent.relative_to(root)) for d in root.glob("*/wp_*/*.cubin")})
     pathlib.Path(out).parent.mkdir(parents=True, exist_ok=True)
     with open(out, "wb") as f:
-        tar = subprocess.Popen(["tar", "cf", "-", "-C", cache, *sorted(set(folders))], stdout=subprocess.PIPE)
+        tar = subprocess.Popen(["tar", "cf", "-", "-C", cache, *folders], stdout=subprocess.PIPE)
         subprocess.run(["xz", "-T2", "-6"], stdin=tar.stdout, stdout=f, check=True)
         if tar.wait() != 0:
             sys.exit(f"tar of {cache} failed")
-    print(f"wrote {out}: {len(set(folders))} CUDA modules, {os.path.getsize(out) / 2**20:.1f} MiB")
+    print(f"wrote {out}: {len(folders)} CUDA modules, {os.path.getsize(out) / 2**20:.1f} MiB")
+
 
 if __name__ == "__main__":
     main()
