@@ -74,11 +74,12 @@ def cg_iteration_bytes(solver):
     return bsr + sum(d.capacity for d in dense if d is not None)
 
 
-def measure(sim, u, steps):
-    """Three warm-up steps (kernel compilation and the preconditioner; with a graph, the uncaptured
-    first step and the captures of both state-swap directions), then the median over `steps`
-    timed steps: (ms/step, CG iterations/step, solves of the timed steps left above the tolerance)."""
-    for _ in range(3):
+def measure(sim, u, steps, warmup=3):
+    """`warmup` untimed steps, at least three (kernel compilation and the preconditioner; with a
+    graph, the uncaptured first step and the captures of both state-swap directions; the projected
+    guess's history fills with them), then the median over `steps` timed steps: (ms/step, CG
+    iterations/step, solves of the timed steps left above the tolerance)."""
+    for _ in range(max(3, warmup)):
         sim.step(u)
     wp.synchronize_device(sim.device)
     failed = sim.solver.unconverged_solves
@@ -86,16 +87,23 @@ def measure(sim, u, steps):
     return 1e3 * sec, its, sim.solver.unconverged_solves - failed
 
 
-def try_measure(sim, u, steps, label):
+def try_measure(sim, u, steps, label, warmup=3):
     """measure(), or None with the error printed, so that one failing variant (a kernel that does
     not compile for this card, say) does not cost the rest of the run."""
     print(f"[{time.strftime('%H:%M:%S')}] {label}", file=sys.stderr, flush=True)
     try:
-        return measure(sim, u, steps)
+        return measure(sim, u, steps, warmup)
     except Exception as e:  # noqa: BLE001 - reported and skipped, by design
         first_line = (str(e).splitlines() or [""])[0]  # MemoryError, say, has no message
         print(f"| {label} | failed: {type(e).__name__}: {first_line[:200]} |", flush=True)
         return None
+
+
+def guess_options(spec):
+    """ImplicitEuler options of an --initial-guess entry: "projection:K" is the projection over the
+    last K solutions (guess_history), any other name that guess with its defaults."""
+    name, _, history = spec.partition(":")
+    return dict(initial_guess=name, **({"guess_history": int(history)} if history else {}))
 
 
 def equilibrium_positions(robot, key, cache_dir):
@@ -202,9 +210,12 @@ def main(argv=None):
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
                          "rotated rest inverse's products); --two-level adds the two-level ones")
     ap.add_argument("--initial-guess", nargs="*", default=["auto"],
-                    choices=["auto", "zero", "previous", "linear", "quadratic", "projection"],
-                    help="the CG's initial guesses compared (ImplicitEuler initial_guess; on the CPU the "
-                         "batches take the first)")
+                    help="the CG's initial guesses compared (ImplicitEuler initial_guess: auto, zero, previous, "
+                         "linear, quadratic, projection; projection:K keeps the last K solutions, guess_history; "
+                         "on the CPU the batches take the first)")
+    ap.add_argument("--warmup", type=int, default=3,
+                    help="untimed steps before the timed ones (at least 3); the projection's history fills with "
+                         "them, so a long warm-up times the steps of a long run")
     ap.add_argument("--single-storage", nargs="*", default=["float32"], choices=["float32", "float64"],
                     help="one robot on CUDA: the dense inverse's storage types compared (gemv and packed)")
     ap.add_argument("--packed-block", type=int, default=None,
@@ -238,6 +249,9 @@ def main(argv=None):
     ap.add_argument("--equilibrium-cache", default=None,
                     help="folder of the trunks' static equilibria (read if there, else solved and written)")
     a = ap.parse_args(argv)
+    for spec in a.initial_guess:
+        if spec.partition(":")[0] not in ("auto", "zero", "previous", "linear", "quadratic", "projection"):
+            ap.error(f"--initial-guess {spec}: not one of auto, zero, previous, linear, quadratic, projection[:K]")
     fused = list(itertools.product(a.unroll, a.cg_matvec, a.cg_block_dim))
     dev = wp.get_device(a.device)
     bw = None if dev.is_cpu else copy_bandwidth(dev)
@@ -264,7 +278,7 @@ def main(argv=None):
                 opts = dict(linear_solver=solver) if dev.is_cpu else dict(
                     linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
                     preconditioner_product=product if product in ("gemv", "packed") else "auto")
-                opts.update(initial_guess=guess, preconditioner_storage=storage, assembly=assembly)
+                opts.update(**guess_options(guess), preconditioner_storage=storage, assembly=assembly)
                 if product == "packed":
                     popts = dict(packed_stage_x=px == "shared")
                     if a.packed_block is not None:
@@ -285,7 +299,7 @@ def main(argv=None):
                 sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
                                    max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "
-                                                   f"fused={fcfg} guess={guess}")
+                                                   f"fused={fcfg} guess={guess}", a.warmup)
                 if got is None:
                     continue
                 ms, its, failed = got
@@ -325,7 +339,7 @@ def main(argv=None):
                     (solver, "rotated-two-level", k, None, {}, mv, guess, asm) for asm in a.assembly
                     for guess in a.initial_guess for solver in a.solvers for mv in matvecs(solver)
                     for k in a.two_level]
-                opts = dict(initial_guess=a.initial_guess[0])
+                opts = guess_options(a.initial_guess[0])
                 if not dev.is_cpu:
                     opts.update(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
@@ -334,17 +348,17 @@ def main(argv=None):
                 for solver, pre, product, storage, pre_opts, mv, guess, asm in configs:
                     if pre == "rotated-two-level":  # "product": its coarse_modes
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product,
-                                             preconditioner_options={}, cg_matvec=mv, initial_guess=guess,
-                                             assembly=asm)
+                                             preconditioner_options={}, cg_matvec=mv, assembly=asm,
+                                             **guess_options(guess))
                         sim.reset(positions=layout.join([q_eq] * B))
                     elif product is not None:
                         # the same simulator (model, batch) with another solver: new preconditioner, captures
                         sim.configure_solver(linear_solver=solver, preconditioner=pre, preconditioner_product=product,
                                              preconditioner_storage=storage, preconditioner_options=pre_opts,
-                                             cg_matvec=mv, initial_guess=guess, assembly=asm)
+                                             cg_matvec=mv, assembly=asm, **guess_options(guess))
                         sim.reset(positions=layout.join([q_eq] * B))
                     got = try_measure(sim, u, a.steps,
-                                      f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts} {guess} {asm}")
+                                      f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts} {guess} {asm}", a.warmup)
                     if got is None:
                         continue
                     ms, its, failed = got
@@ -360,9 +374,11 @@ def main(argv=None):
                         product = f"{product} ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split}{form})"
                     if sim.solver.assembly != "atomic":
                         product = f"{product}, {sim.solver.assembly} assembly"
+                    g = sim.solver.guess
+                    guess = sim.solver.initial_guess + (f":{g.history}" if g is not None else "")
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
                                solver=sim.solver.linear_solver, cg_matvec=sim.solver.cg_matvec, preconditioner=pre,
-                               product=product, storage=storage, graph=sim.graph, initial_guess=sim.solver.initial_guess,
+                               product=product, storage=storage, graph=sim.graph, initial_guess=guess,
                                assembly=sim.solver.assembly,
                                ms_per_step=ms,
                                robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its, unconverged=failed,
@@ -371,7 +387,7 @@ def main(argv=None):
                     name = sim.solver.linear_solver
                     name += f" ({sim.solver.cg_matvec})" if name == "fused-cg" else ""
                     print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {name} | {pre} | {product} | "
-                          f"{'-' if name in GUESSLESS_SOLVERS else sim.solver.initial_guess} | {ms:.3f} | "
+                          f"{'-' if name in GUESSLESS_SOLVERS else guess} | {ms:.3f} | "
                           f"{1e3 * B / ms:.0f} | {its:.1f} | {failed} | {'-' if not its else f'{ms / its:.4f}'} | "
                           f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
                 del sim

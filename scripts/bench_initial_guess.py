@@ -16,7 +16,7 @@ the rotated rest inverse's batch product ("auto") and the inverse stored in the 
 bench_gpu times steps 4-8 or 4-13 after the pull starts (3 warm-up steps).
 
     python scripts/bench_initial_guess.py [--sizes 700 1550] [--dtypes float64 float32]
-        [--scenarios constant sine jumps] [--batch B] [--warmup 3] [--equilibrium-cache .gpu/eq]
+        [--scenarios constant sine jumps] [--batch B] [--warmup 3] [--history 8] [--equilibrium-cache .gpu/eq]
 """
 from __future__ import annotations
 
@@ -48,12 +48,13 @@ def tensions(scenario, num_cables, step, dt=0.01, robots=1):
     raise ValueError(f"unknown scenario {scenario!r}")
 
 
-def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6, scenario="constant", robots=1):
-    opts = dict(preconditioner_product="packed")
+def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6, scenario="constant", robots=1,
+                        history=8):
+    opts = dict(preconditioner_product="packed", guess_history=history)
     if robots > 1:  # bench_gpu's batch default: the batch product, the inverse stored in the state's type
         robot, layout = batch([robot] * robots)
         q_eq = layout.join([q_eq] * robots)
-        opts = dict(preconditioner_product="auto", preconditioner_storage=dtype)
+        opts = dict(preconditioner_product="auto", preconditioner_storage=dtype, guess_history=history)
     sim = ws.Simulator(robot, dt=0.01, dtype=dtype, linear_solver="fused-cg", tol=tol,
                        preconditioner="rotated-rest-inverse", initial_guess=guess, initial_positions=q_eq, **opts)
     for k in range(warmup):
@@ -73,9 +74,11 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1, help="robots in one block-diagonal system")
     ap.add_argument("--scenarios", nargs="*", default=["constant"], choices=["constant", "sine", "jumps"])
     ap.add_argument("--guesses", nargs="*", default=list(GUESSES), choices=list(GUESSES))
+    ap.add_argument("--history", type=int, default=8, help="the solutions the projection keeps (guess_history)")
     ap.add_argument("--equilibrium-cache", default=None)
     a = ap.parse_args(argv)
-    print(f"# CG iterations per step, mean over steps {a.warmup + 1}-{a.warmup + a.steps}, batch of {a.batch}")
+    print(f"# CG iterations per step, mean over steps {a.warmup + 1}-{a.warmup + a.steps}, batch of {a.batch}, "
+          f"projection over the last {a.history} solutions")
     print("| trunk | nodes | scenario | dtype | " + " | ".join(a.guesses) + " |")
     print("| --- | --- | --- | --- | " + " | ".join("---" for _ in a.guesses) + " |")
     for key in a.sizes:
@@ -83,7 +86,8 @@ def main(argv=None):
         q_eq = equilibrium_positions(robot, key, a.equilibrium_cache)
         for scenario in a.scenarios:
             for dtype in a.dtypes:
-                its = [iterations_per_step(robot, q_eq, dtype, g, a.steps, a.warmup, scenario=scenario, robots=a.batch)
+                its = [iterations_per_step(robot, q_eq, dtype, g, a.steps, a.warmup, scenario=scenario, robots=a.batch,
+                                           history=a.history)
                        for g in a.guesses]
                 print(f"| ~{key} | {robot.num_nodes} | {scenario} | {dtype} | " + " | ".join(f"{x:.1f}" for x in its)
                       + " |", flush=True)
