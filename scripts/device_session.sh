@@ -54,6 +54,10 @@ large() {  # $1: extra options
         --dtypes float64 --solvers fused-cg --initial-guess projection --steps 3 --equilibrium-cache $E $1 \
         --json "$OUT/large${2:-}.json" 2>&1 | tee "$OUT/large${2:-}.log"
 }
+history() {  # the projected guess over 8 and 16 solutions, timed after 40 steps (a long run's steps)
+    timeout "${T6:-45}" python3 scripts/bench_gpu.py $B --dtypes float64 --products gemm --gemm 64x64x32:128:float32 \
+        --initial-guess projection:8 projection:16 --warmup 40 --steps 10 2>&1 | tee "$OUT/history.log"
+}
 tests() {  # $1: seconds for the tests; precompile_cuda.py's TEST_FILES are these files
     timeout "$1" python3 -m pytest -v -p no:cacheprovider -k cuda tests/test_hodlr.py tests/test_assembly.py \
         tests/test_preconditioner.py tests/test_fem.py tests/test_cable.py tests/test_dynamics.py \
@@ -64,12 +68,15 @@ case "$plan" in
         large "--single-products -"
         batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
         breakdown
-        timeout "${T4:-95}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm \
+        timeout "${T4:-85}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm \
             --gemm 64x64x32:128:float32 --assembly gather --cg-matvec rows upper --steps 10 2>&1 | tee "$OUT/batch64g.log"
-        timeout "${T5:-75}" python3 scripts/bench_gpu.py $B --dtypes float32 --products hodlr gemm \
+        timeout "${T5:-60}" python3 scripts/bench_gpu.py $B --dtypes float32 --products hodlr gemm \
             --gemm 64x64x32:128 --assembly gather --steps 10 2>&1 | tee "$OUT/batch32.log"
+        history ;;&
+    all)
         left=$(( ${ALL_S:-570} - SECONDS ))
-        if [ "$plan" = all ] && [ "$left" -gt 60 ]; then echo "# tests in the $left s left"; tests "$left"; fi ;;
+        if [ "$left" -gt 60 ]; then echo "# tests in the $left s left"; tests "$left"; fi ;;
+    full) ;;
     short)
         T3=${T3:-90} large "--single-products -"
         T1=${T1:-150} batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"

@@ -88,8 +88,9 @@ def step_both_ways(sim, u):
     sim.solver.step(s_in, s_out, sim.control, sim.dt, device_side=True)
 
 
-def stage_batch(a, robot, q_eq, dtype, specs, products, assemblies, matvecs):
-    """The batch configurations of device_session.sh's bench_gpu calls, one step each on the CPU."""
+def stage_batch(a, robot, q_eq, dtype, specs, products, assemblies, matvecs, history=8):
+    """The batch configurations of device_session.sh's bench_gpu calls, one step each on the CPU
+    (`history`: the projected guess's guess_history, whose kernels depend on it)."""
     joined, layout = batch([robot] * a.robots)
     u = np.random.default_rng(0).uniform(0.0, 0.1, joined.num_cables)
     q0 = layout.join([q_eq] * a.robots)
@@ -104,7 +105,7 @@ def stage_batch(a, robot, q_eq, dtype, specs, products, assemblies, matvecs):
                     sim.configure_solver(linear_solver="fused-cg", preconditioner="rotated-rest-inverse",
                                          preconditioner_product=product, preconditioner_storage=storage,
                                          preconditioner_options=opts, cg_matvec=mv, initial_guess="projection",
-                                         assembly=asm)
+                                         guess_history=history, assembly=asm)
                     sim.reset(positions=q0)
                     step_both_ways(sim, u)
                     print(f"[{time.strftime('%H:%M:%S')}] staged batch {dtype} {product} {storage} {opts} {asm} {mv}",
@@ -145,6 +146,7 @@ def main(argv=None):
             stage_batch(a, robot, q_eq, "float64", spec64, ["hodlr", "gemm"], ["atomic"], ["rows"])
             stage_batch(a, robot, q_eq, "float64", spec64[:1], ["hodlr", "gemm"], ["gather"], ["rows", "upper"])
             stage_batch(a, robot, q_eq, "float32", ["64x64x32:128"], ["hodlr", "gemm"], ["gather"], ["rows"])
+            stage_batch(a, robot, q_eq, "float64", spec64[:1], ["gemm"], ["atomic"], ["rows"], history=16)
         if "breakdown" in a.plans:
             bench_cg_breakdown.main(["--device", "cpu", "--size", "700", "--batch", str(a.robots), "--reps", "1",
                                      "--steps", "1", "--block-dims", "256", "--dtype", "float64",

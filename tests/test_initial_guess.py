@@ -6,6 +6,8 @@ projection reproduces any combination of the solutions it keeps and equals the G
 solution computed in numpy from them (a second formulation); the guess must not change the
 solution beyond the solve's tolerance; on smooth motion a better guess cannot need more
 iterations than starting from zero."""
+import math
+
 import numpy as np
 import pytest
 import warp as wp
@@ -64,13 +66,13 @@ def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations
     assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "linear"
 
 
-def _assembled(device, dtype="float64", robots=1):
+def _assembled(device, dtype="float64", robots=1, history=4):
     """A simulator of `robots` beams after a few bent steps (its step matrix assembled there)."""
     from warpsoft.batch import batch
 
     robot = beam() if robots == 1 else batch([beam(E) for E in np.linspace(2e5, 6e5, robots)])[0]
     sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver="fused-cg",
-                       initial_guess="projection", guess_history=4)
+                       initial_guess="projection", guess_history=history)
     sim.run(0.03, tensions=[0.2] * robot.num_cables)
     return sim
 
@@ -84,19 +86,32 @@ def _record(sim, xs):
         wp.launch(m.kernels["advance_step"], 1, device=m.device, inputs=[s.step_counter])
 
 
-def test_projection_reproduces_combinations_of_its_solutions_and_matches_numpy_galerkin(device):
-    """With solutions x_1..x_4 recorded (as differences) and b = A sum a_j x_j, the guess is
-    sum a_j x_j; with a random b it is S (S^T A S)^{-1} S^T b, S = [x_1 .. x_4] (numpy); with
-    more solutions than kept, only the last 4 count; with none since the reset, zero."""
-    sim = _assembled(device)
+@pytest.mark.parametrize("k", [4, 16])
+def test_projection_reproduces_combinations_of_its_solutions_and_matches_numpy_galerkin(device, k):
+    """With solutions x_1..x_k recorded (as differences) and b = A sum a_j x_j, the guess is
+    sum a_j x_j; with a random b it is S (S^T A S)^{-1} S^T b, S a basis of span(x_1 .. x_k) (numpy); with
+    more solutions than kept, only the last k count; with none since the reset, zero. k = 16 is
+    the most guess_history allows."""
+    sim = _assembled(device, history=k)
     s, m = sim.solver, sim.model
     A = s._scipy_matrix().toarray()
     n = m.num_nodes
     rng = np.random.default_rng(11)
-    xs = [rng.standard_normal((n, 3)) for _ in range(6)]
+    # the last k solutions made from k random backward differences d_i (newest first: x_{-j} =
+    # sum_i (-1)^i C(j, i) d_i), after two older random ones that must not count: the differences
+    # the guess keeps are then well conditioned at any k (those of k random solutions grow like
+    # C(k, k/2), 1e4 times their size at k = 16, too ill-conditioned a basis to test against)
+    d = rng.standard_normal((k, n, 3))
+    newest_first = [sum((-1) ** i * math.comb(j, i) * d[i] for i in range(j + 1)) for j in range(k)]
+    xs = [rng.standard_normal((n, 3)) for _ in range(2)] + newest_first[::-1]
     _record(sim, xs)
-    S = np.array([x.ravel() for x in xs[-4:]]).T
-    for b in (A @ (S @ np.array([0.5, -1.0, 2.0, 0.25])), rng.standard_normal(3 * n)):
+    # the span of the last k as their backward differences (newest first), columns scaled to one
+    diffs, D = [x.ravel() for x in xs[::-1][:k]], []
+    while diffs:
+        D.append(diffs[0])
+        diffs = [diffs[j] - diffs[j + 1] for j in range(len(diffs) - 1)]
+    S = np.array(D).T / np.linalg.norm(D, axis=1)
+    for b in (A @ (S @ rng.uniform(-2.0, 2.0, k)), rng.standard_normal(3 * n)):
         s.rhs.assign(b.reshape(n, 3).astype(m.np_dtype))
         s.guess.project(m.A, s.rhs, s.dv)
         ref = S @ np.linalg.solve(S.T @ A @ S, S.T @ b)
