@@ -36,7 +36,7 @@ import warp as wp
 
 import warpsoft as ws
 from warpsoft.batch import batch
-from warpsoft.integrator import GUESSLESS_SOLVERS
+from warpsoft.integrator import GUESSLESS_SOLVERS, INITIAL_GUESSES, PROJECTION
 
 from bench_step import generated_trunk, time_steps
 
@@ -101,9 +101,13 @@ def try_measure(sim, u, steps, label, warmup=3):
 
 def guess_options(spec):
     """ImplicitEuler options of an --initial-guess entry: "projection:K" is the projection over the
-    last K solutions (guess_history), any other name that guess with its defaults."""
-    name, _, history = spec.partition(":")
-    return dict(initial_guess=name, **({"guess_history": int(history)} if history else {}))
+    last K solutions (guess_history), any other name that guess with its defaults. ValueError for
+    an entry that is neither."""
+    name, colon, history = spec.partition(":")
+    names = ("auto", PROJECTION, *INITIAL_GUESSES)
+    if name not in names or (colon and (name != PROJECTION or not history.isdigit())):
+        raise ValueError(f"--initial-guess {spec}: not one of {', '.join(names)}, {PROJECTION}:K")
+    return dict(initial_guess=name, **({"guess_history": int(history)} if colon else {}))
 
 
 def equilibrium_positions(robot, key, cache_dir):
@@ -250,8 +254,10 @@ def main(argv=None):
                     help="folder of the trunks' static equilibria (read if there, else solved and written)")
     a = ap.parse_args(argv)
     for spec in a.initial_guess:
-        if spec.partition(":")[0] not in ("auto", "zero", "previous", "linear", "quadratic", "projection"):
-            ap.error(f"--initial-guess {spec}: not one of auto, zero, previous, linear, quadratic, projection[:K]")
+        try:
+            guess_options(spec)
+        except ValueError as e:
+            ap.error(str(e))
     fused = list(itertools.product(a.unroll, a.cg_matvec, a.cg_block_dim))
     dev = wp.get_device(a.device)
     bw = None if dev.is_cpu else copy_bandwidth(dev)

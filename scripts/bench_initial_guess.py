@@ -50,13 +50,14 @@ def tensions(scenario, num_cables, step, dt=0.01, robots=1):
 
 def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6, scenario="constant", robots=1,
                         history=8):
-    opts = dict(preconditioner_product="packed", guess_history=history)
+    opts = dict(preconditioner_product="packed")
     if robots > 1:  # bench_gpu's batch default: the batch product, the inverse stored in the state's type
         robot, layout = batch([robot] * robots)
         q_eq = layout.join([q_eq] * robots)
-        opts = dict(preconditioner_product="auto", preconditioner_storage=dtype, guess_history=history)
+        opts = dict(preconditioner_product="auto", preconditioner_storage=dtype)
     sim = ws.Simulator(robot, dt=0.01, dtype=dtype, linear_solver="fused-cg", tol=tol,
-                       preconditioner="rotated-rest-inverse", initial_guess=guess, initial_positions=q_eq, **opts)
+                       preconditioner="rotated-rest-inverse", initial_guess=guess, guess_history=history,
+                       initial_positions=q_eq, **opts)
     for k in range(warmup):
         sim.step(tensions(scenario, robot.num_cables, k, robots=robots))
     i0 = sim.solver.total_iterations

@@ -29,27 +29,7 @@ import scipy.sparse as sp
 from warpsoft.hodlr import hodlr
 
 from bench_gpu import pulled_step_system
-
-
-def pcg_iterations(A, b, apply_M, tol, cap=2000):
-    x = np.zeros_like(b)
-    r = b.copy()
-    z = apply_M(r)
-    p = z.copy()
-    rz = r @ z
-    nb = np.linalg.norm(b)
-    for it in range(1, cap + 1):
-        Ap = A @ p
-        alpha = rz / (p @ Ap)
-        x += alpha * p
-        r -= alpha * Ap
-        if np.linalg.norm(r) <= tol * nb:
-            return it
-        z = apply_M(r)
-        rz_new = r @ z
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-    return cap
+from study_refinement import pcg
 
 
 def main(argv=None):
@@ -81,7 +61,7 @@ def main(argv=None):
     print("| --- | --- | --- | --- | --- | --- |")
 
     def row(name, levels, tol, kmax, madds, Pt):
-        its = pcg_iterations(A, b, lambda r: R @ (Pt @ (R.T @ r)), a.cg_tol)
+        _, its = pcg(A, b, lambda r: R @ (Pt @ (R.T @ r)), np.zeros_like(b), a.cg_tol, cap=2000)
         print(f"| {name} | {levels} | {tol} | {kmax} | {madds / n ** 2:.3f} | {its} |", flush=True)
 
     row("dense, float64", "-", "-", "-", n * n, P)
