@@ -6,7 +6,7 @@ import pytest
 import warpsoft as ws
 from warpsoft.batch import batch
 from warpsoft.errors import ModelError
-from warpsoft.hodlr import hodlr
+from warpsoft.hodlr import hodlr, truncated_svd
 
 from test_preconditioner import beam
 
@@ -65,6 +65,23 @@ def test_truncation_error_is_bounded_by_the_tolerance():
         grouped(X, ra, Br, Sl, T, rc, K)
         grouped(T, pa, Bp, K2, Y, pc, Sl2)
     np.testing.assert_allclose(Y, X @ form.dense(), atol=1e-12 * np.abs(X @ P).max())
+
+
+@pytest.mark.parametrize("m,n,rank", [(400, 300, 25), (600, 500, 90), (40, 30, 12)])
+def test_truncated_svd_keeps_the_singular_values_above_the_cut(m, n, rank):
+    """A matrix of known singular values 0.9^i, cut between two of them: the randomized range finder
+    (the first two cases; the second doubles its sketch several times) and the full SVD it falls
+    back to (the last, too small to sketch) keep exactly those above the cut, within 2 cut."""
+    rng = np.random.default_rng(3)
+    U0 = np.linalg.qr(rng.standard_normal((m, n)))[0]
+    V0 = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    s0 = 0.9 ** np.arange(n, dtype=float)
+    B = (U0 * s0) @ V0.T
+    cut = 0.5 * (s0[rank - 1] + s0[rank])
+    U, V = truncated_svd(B, cut, np.random.default_rng(0))
+    assert U.shape == (m, rank) and V.shape == (n, rank)
+    assert np.linalg.norm(B - U @ V.T, 2) <= 2 * cut
+    np.testing.assert_allclose(np.linalg.svd(U @ V.T, compute_uv=False)[:rank], s0[:rank], rtol=1e-8)
 
 
 def test_bad_arguments_are_refused():

@@ -125,10 +125,11 @@ def axis_order(X):
     return np.argsort(C @ axis, kind="stable")
 
 
-def hodlr(P, levels=4, tol=1e-7, granule=64):
+def hodlr(P, levels=4, tol=1e-7, granule=64, seed=0):
     """The HODLR form of the symmetric matrix P (n x n numpy array): `levels` bisections of its
     index range at multiples of `granule` (a range shorter than two granules stays one leaf),
-    each off-diagonal block truncated to the singular values above tol * ||P||_2."""
+    each off-diagonal block truncated to the singular values above tol * ||P||_2 (truncated_svd,
+    its random sketches drawn from `seed`: the same P gives the same form)."""
     P = np.asarray(P)
     n = P.shape[0]
     if P.shape != (n, n):
@@ -136,7 +137,8 @@ def hodlr(P, levels=4, tol=1e-7, granule=64):
     if int(levels) < 1 or not (0.0 < float(tol) < 1.0) or int(granule) < 1:
         raise ModelError(f"hodlr: levels >= 1, 0 < tol < 1 and granule >= 1 needed; got {levels}, {tol}, {granule}")
     G = int(granule)
-    cut = float(tol) * np.linalg.norm(P.astype(np.float64), 2)
+    cut = float(tol) * _norm2(P)
+    rng = np.random.default_rng(seed)
     form = HODLR(n=n, granule=G, leaf_off=[], leaf_size=[], leaves=[], levels=[Level() for _ in range(int(levels))])
 
     def split(lo, hi, depth):
@@ -146,18 +148,63 @@ def hodlr(P, levels=4, tol=1e-7, granule=64):
             form.leaves.append(P[lo:hi, lo:hi].copy())
             return
         mid = lo + max(1, int(round((hi - lo) / (2 * G)))) * G
-        U, s, Vt = np.linalg.svd(P[lo:mid, mid:hi].astype(np.float64), full_matrices=False)
-        k = max(1, int(np.sum(s > cut)))
+        U, V = truncated_svd(P[lo:mid, mid:hi].astype(np.float64), cut, rng)
         lv = form.levels[depth]
         lv.r_off.append(lo)
         lv.r_size.append(mid - lo)
         lv.c_off.append(mid)
         lv.c_size.append(hi - mid)
-        lv.U.append((U[:, :k] * s[:k]).astype(P.dtype))
-        lv.V.append(Vt[:k].T.astype(P.dtype))
+        lv.U.append(U.astype(P.dtype))
+        lv.V.append(V.astype(P.dtype))
         split(lo, mid, depth + 1)
         split(mid, hi, depth + 1)
 
     split(0, n, 0)
     form.levels = [lv for lv in form.levels if lv.U]
     return form
+
+
+def _norm2(P, iterations=50):
+    """||P||_2 of the symmetric matrix P: the largest |eigenvalue|, by scipy's Lanczos (eigsh) where P
+    is large, LAPACK below; an n^3 SVD of the whole matrix would cost more than its HODLR form."""
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape[0] <= 512:
+        return float(np.linalg.norm(P, 2))
+    import scipy.sparse.linalg as spla
+
+    v0 = np.ones(P.shape[0])
+    return float(np.abs(spla.eigsh(P, k=1, which="LM", v0=v0, maxiter=iterations * P.shape[0])[0]).max())
+
+
+def truncated_svd(B, cut, rng, start=32, oversample=10, power=1, probes=8):
+    """(U, V) with B ~= U V^T, U = U_svd S: the singular triplets of B above `cut`, at least one.
+
+    A randomized range finder (Halko, Martinsson & Tropp 2011, alg. 4.4 with `power` subspace
+    iterations) on a sketch of k + `oversample` columns, k doubled from `start` until the range Q
+    holds B to `cut`: ||(I - Q Q^T) B||_2 is bounded, with probability 1 - 10^-probes, by
+    10 sqrt(2/pi) max_i ||(I - Q Q^T) B w_i|| over `probes` Gaussian w_i (ibid., eq. 4.3). Then the
+    SVD of Q^T B is truncated at `cut`, so ||B - U V^T||_2 <= 2 cut. Costs O(m n k) against the
+    full SVD's O(m n min(m, n)), which it falls back to when the sketch would reach half of min(m, n).
+    B is a numpy array or anything with B @ X and B.T @ Y for matrices X, Y (a
+    scipy.sparse.linalg.LinearOperator: a block of an inverse applied by sparse solves, say)."""
+    m, n = B.shape
+    full = min(m, n)
+    k = start
+    while k + oversample < full // 2:
+        Y = B @ rng.standard_normal((n, k + oversample))
+        for _ in range(power):
+            Q = np.linalg.qr(Y)[0]
+            Y = B @ (B.T @ Q)
+        Q = np.linalg.qr(Y)[0]
+        W = B @ rng.standard_normal((n, probes))
+        residual = 10.0 * np.sqrt(2.0 / np.pi) * np.linalg.norm(W - Q @ (Q.T @ W), axis=0).max()
+        if residual <= cut:
+            Uc, s, Vt = np.linalg.svd((B.T @ Q).T, full_matrices=False)  # Q^T B
+            r = max(1, int(np.sum(s > cut)))
+            return (Q @ Uc[:, :r]) * s[:r], Vt[:r].T
+        k *= 2
+    if not isinstance(B, np.ndarray):
+        B = B @ np.eye(n)
+    U, s, Vt = np.linalg.svd(B, full_matrices=False)
+    r = max(1, int(np.sum(s > cut)))
+    return U[:, :r] * s[:r], Vt[:r].T
