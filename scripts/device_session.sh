@@ -22,8 +22,8 @@
 #   short  the large trunks, the batch's products, each launch alone
 #   last   the batch's two products end to end, each launch alone
 #   large  the large trunks alone (the scaling target), for a call of ~2 minutes
-#   tests  the device-parametrised tests never run on a GPU, the two-level preconditioner on the
-#          large trunks
+#   tests  the device-parametrised tests never run on a GPU, then on the large trunks block Jacobi, the
+#          two-level preconditioner and (20k tets: the dense inverse fits) the packed rotated rest inverse
 #   all    full, then tests in the time left of a 570 s call (ALL_S overrides the 570)
 set -o pipefail
 plan=${1:-full}
@@ -88,7 +88,7 @@ case "$plan" in
         T2=${T2:-60} breakdown ;;
     tests)
         tests "${T1:-300}"
-        T3=${T3:-200} large "--single-products --two-level 64" -twolevel ;;
+        T3=${T3:-200} large "--single-products - packed --dense-max-dofs 15000 --two-level 64" -twolevel ;;
     *) echo "unknown plan $plan: full, all, short, last, large or tests" >&2; exit 2 ;;
 esac
 tar cf - --exclude=./1.20.1/lto -C /tmp/wcache . | xz -T8 -6 > "$OUT/kcache.tar.xz" && ls -la "$OUT/kcache.tar.xz"
