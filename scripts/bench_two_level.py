@@ -108,15 +108,16 @@ def rest_inverses(solver, h, robot, hodlrs, key, dense_max_dofs, lam_min):
               f"|corr(node index, z)| = {axis:.2f}", flush=True)
         half = 3 * (robot.num_nodes // 2)
 
-        def solve_on(X, rows_from, cols_from):  # A_0^{-1} applied to X placed at rows cols_from.., read at rows_from..
+        def solve_at(X, row):  # A_0^{-1} [0; X; 0], X placed from `row` on
             Z = np.zeros((n, X.shape[1]))
-            Z[cols_from:cols_from + X.shape[0]] = X
+            Z[row:row + X.shape[0]] = X
             return lu.solve(Z)
 
+        # the first level's off-diagonal block A_0^{-1}[:half, half:] and its transpose, by solves
         B = spla.LinearOperator((half, n - half), dtype=np.float64,
-                                matvec=lambda x: solve_on(x.reshape(-1, 1), 0, half)[:half, 0],
-                                matmat=lambda X: solve_on(X, 0, half)[:half],
-                                rmatmat=lambda Y: solve_on(Y, half, 0)[half:])
+                                matvec=lambda x: solve_at(x.reshape(-1, 1), half)[:half, 0],
+                                matmat=lambda X: solve_at(X, half)[:half],
+                                rmatmat=lambda Y: solve_at(Y, 0)[half:])
         for tol in sorted({t for _, t in hodlrs}, reverse=True):
             t0 = time.perf_counter()
             U, _ = truncated_svd(B, tol / lam_min, np.random.default_rng(0))

@@ -137,8 +137,8 @@ def hodlr(P, levels=4, tol=1e-7, granule=64, seed=0):
     if int(levels) < 1 or not (0.0 < float(tol) < 1.0) or int(granule) < 1:
         raise ModelError(f"hodlr: levels >= 1, 0 < tol < 1 and granule >= 1 needed; got {levels}, {tol}, {granule}")
     G = int(granule)
-    cut = float(tol) * _norm2(P)
     rng = np.random.default_rng(seed)
+    cut = float(tol) * _norm2(P, rng)
     form = HODLR(n=n, granule=G, leaf_off=[], leaf_size=[], leaves=[], levels=[Level() for _ in range(int(levels))])
 
     def split(lo, hi, depth):
@@ -164,16 +164,16 @@ def hodlr(P, levels=4, tol=1e-7, granule=64, seed=0):
     return form
 
 
-def _norm2(P, iterations=50):
-    """||P||_2 of the symmetric matrix P: the largest |eigenvalue|, by scipy's Lanczos (eigsh) where P
-    is large, LAPACK below; an n^3 SVD of the whole matrix would cost more than its HODLR form."""
+def _norm2(P, rng):
+    """||P||_2 of the symmetric matrix P: its largest |eigenvalue|, by scipy's Lanczos (eigsh, from a
+    random start drawn from rng) where P is large, LAPACK below; an n^3 SVD of the whole matrix
+    would cost more than its HODLR form."""
     P = np.asarray(P, dtype=np.float64)
     if P.shape[0] <= 512:
         return float(np.linalg.norm(P, 2))
     import scipy.sparse.linalg as spla
 
-    v0 = np.ones(P.shape[0])
-    return float(np.abs(spla.eigsh(P, k=1, which="LM", v0=v0, maxiter=iterations * P.shape[0])[0]).max())
+    return float(np.abs(spla.eigsh(P, k=1, which="LM", v0=rng.standard_normal(P.shape[0]))[0]).max())
 
 
 def truncated_svd(B, cut, rng, start=32, oversample=10, power=1, probes=8):
