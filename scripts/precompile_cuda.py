@@ -119,6 +119,22 @@ def stage_single(robot, q_eq, dtype):
     step_both_ways(sim, np.full(robot.num_cables, 0.05))
 
 
+def stage_large(robot, q_eq, rec):
+    """One robot with the large trunks' other preconditioners in device_session.sh's tests plan
+    (bench_gpu --single-products packed --two-level 64, float64): the packed rotated rest inverse
+    and the two-level preconditioner with 64 coarse modes; their kernels do not depend on the size.
+    The two-level one's row_dot runs one thread per block on the CPU and its own block_dim on CUDA
+    (not the per-node kernels' 256), so that launch is added to `rec` by hand."""
+    for pre, opts in (("rotated-rest-inverse", dict(preconditioner_product="packed")),
+                      ("rotated-two-level", dict(coarse_modes=64))):
+        sim = ws.Simulator(robot, dt=0.01, device="cpu", dtype="float64", tol=1e-6, linear_solver="fused-cg",
+                           preconditioner=pre, initial_guess="projection", initial_positions=q_eq, **opts)
+        step_both_ways(sim, np.full(robot.num_cables, 0.05))
+        P = sim.solver.preconditioner
+        if getattr(P, "restrict_by_rows", False):
+            rec.launches.add((P.row_dot.module, P.block_dim))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100, H200)")
@@ -128,8 +144,9 @@ def main(argv=None):
                     help="robots in the staged batch (the gemm product needs 64; the kernels do not depend on it)")
     ap.add_argument("--cpu-launch-block-dims", type=int, nargs="*", default=[256])
     ap.add_argument("--plans", nargs="*", default=["batch", "breakdown", "single"],
-                    choices=["batch", "breakdown", "single", "tests"],
-                    help="tests: the CPU cases of device_session.sh's test files (their CUDA cases compile "
+                    choices=["batch", "breakdown", "single", "large", "tests"],
+                    help="large: one robot with the packed rest inverse and the two-level preconditioner; "
+                         "tests: the CPU cases of device_session.sh's test files (their CUDA cases compile "
                          "the same kernels, with one thread per block mapped as above)")
     ap.add_argument("--equilibrium-cache", default=None)
     a = ap.parse_args(argv)
@@ -156,6 +173,8 @@ def main(argv=None):
         if "single" in a.plans:
             for dtype in ("float64", "float32"):
                 stage_single(robot, q_eq, dtype)
+        if "large" in a.plans:
+            stage_large(robot, q_eq, rec)
         if "tests" in a.plans:
             import pytest
 
