@@ -65,10 +65,11 @@ def main(argv=None):
         q = equilibrium_positions(robot, key, a.equilibrium_cache)
         sim = ws.Simulator(robot, dt=h, linear_solver="scipy-lagged-lu", initial_positions=q)
         s = sim.solver
-        lam, vec = spla.eigsh(rest_matrix(s, h, robot.num_nodes).tocsc(), k=max(a.coarse), sigma=0.0, which="LM")
+        A0 = rest_matrix(s, h, robot.num_nodes)
+        lam, vec = spla.eigsh(A0.tocsc(), k=max(a.coarse), sigma=0.0, which="LM")
         order = np.argsort(lam)  # the softest first
         lam, vec = lam[order], vec[:, order]
-        inverses = rest_inverses(s, h, robot, hodlrs, key, a.dense_max_dofs, lam[0]) if a.rest_inverse else []
+        inverses = rest_inverses(A0, robot, hodlrs, key, a.dense_max_dofs, lam[0]) if a.rest_inverse else []
         sim.reset(positions=q)
         u = np.zeros(robot.num_cables)
         u[0] = a.tension
@@ -92,13 +93,13 @@ def main(argv=None):
             print(f"| ~{key} | {n} | {i} | " + " | ".join(cells) + " |", flush=True)
 
 
-def rest_inverses(solver, h, robot, hodlrs, key, dense_max_dofs, lam_min):
-    """[A_0^{-1}, then each HODLR form of it as a dense matrix] (float64), with a line per form on
-    what it costs: its largest off-diagonal rank and its product's multiply-adds over n^2. Above
-    dense_max_dofs: [A_0^{-1} as an operator (sparse LU solves)], with the first level's rank of
-    each form (lam_min: A_0's smallest eigenvalue, 1 / ||A_0^{-1}||_2)."""
+def rest_inverses(A0, robot, hodlrs, key, dense_max_dofs, lam_min):
+    """[A0^{-1}, then each HODLR form of it as a dense matrix] (float64) of the rest-shape step matrix
+    A0 (scipy sparse), with a line per form on what it costs: its largest off-diagonal rank and its
+    product's multiply-adds over n^2. Above dense_max_dofs: [A0^{-1} as an operator (sparse LU
+    solves)], with the first level's rank of each form (lam_min: A0's smallest eigenvalue,
+    1 / ||A0^{-1}||_2)."""
     t0 = time.perf_counter()
-    A0 = rest_matrix(solver, h, robot.num_nodes)
     n = A0.shape[0]
     axis = abs(np.corrcoef(np.arange(robot.num_nodes), robot.mesh.nodes[:, 2])[0, 1])
     if n > dense_max_dofs:
