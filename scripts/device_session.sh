@@ -7,7 +7,8 @@
 #   call 2 at once (carry .whlparts/xb .whlparts/small .gpu .shared):
 #       cp .whlparts/xb/* /tmp/wp/ && bash scripts/device_session.sh full     # or short, last, tests
 #
-# Here, before: `bash scripts/device_wheel_parts.sh`; the trunks' equilibria in .gpu/eq (any bench
+# Here, before: `bash scripts/device_prepare.sh` builds all of what follows that is missing. Or by
+# hand: `bash scripts/device_wheel_parts.sh`; the trunks' equilibria in .gpu/eq (any bench
 # with --equilibrium-cache .gpu/eq solves them once, 8 min on this CPU); the shared trunk mesh in
 # .shared/meshes (cp -r ../shared/meshes/softrobots-trunk .shared/meshes/). The Warp kernel cache
 # comes back as $OUT/kcache.tar.xz: keep it as .gpu/kcache.tar.xz for the next run (no recompiles
