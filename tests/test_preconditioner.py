@@ -188,7 +188,8 @@ def test_graph_replay_matches_uncaptured_steps(device, solver):
 
 
 @pytest.mark.parametrize("solver", CG_SOLVERS)
-@pytest.mark.parametrize("device_side,product", [(False, "gemv"), (True, "gemv"), (True, "gemm"), (True, "packed")])
+@pytest.mark.parametrize("device_side,product", [(False, "gemv"), (True, "gemv"), (True, "gemm"), (True, "packed"),
+                                                 (True, "blas")])
 def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, device_side, product, solver):
     youngs, tensions = [2e5, 3e5, 6e5, 4e5, 5e5], [[0.1], [0.05], [0.2], [0.0], [0.15]]
     alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.15, tensions=u)
@@ -196,7 +197,7 @@ def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, devic
     joined, layout = batch([beam(E) for E in youngs])
     sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=solver, tol=1e-12,
                        preconditioner_product=product,
-                       preconditioner_storage="float64" if product == "gemm" else "float32")
+                       preconditioner_storage="float64" if product in ("gemm", "blas") else "float32")
     sim.solver.prepare(sim.dt)
     P = sim.solver.preconditioner
     assert isinstance(P, RotatedRestInverse) and P.num_robots == 5 and P.dense().shape == (3 * beam().num_nodes,) * 2
@@ -237,6 +238,7 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
                           (None, "gemm", "float64", False, 3), (None, "gemm", "float32", False, 5),
                           (None, "hodlr", "float64", False, 0), (None, "hodlr", "float64", False, 1),
                           (None, "hodlr", "float64", False, 3), (None, "hodlr", "float32", False, 1),
+                          (None, "blas", "float64", False, 1), (None, "blas", "float32", False, 1),
                           (None, "packed", "float64", False, 1), (2, "packed", "float64", False, 1),
                           (None, "packed", "float64", True, 1), (2, "packed", "float64", True, 1),
                           (2, "packed", "float64", False, 4)])
@@ -248,7 +250,7 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
     dimension split over that many thread blocks per output tile, summed by atomics; "hodlr": the
     grouped products of the HODLR form's padded pieces, against the matrix that form stands for,
     `group` the most inner tiles a thread block sums (0: no split; 1: every piece split into
-    single tiles)) or the packed
+    single tiles)), the library GEMM ("blas": numpy's on the CPU, cuBLAS's on CUDA) or the packed
     upper-triangle blocks (8 x 8, the last one partial), with x read from global memory or
     staged in shared memory, one block or 4 per thread block (the last group partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])

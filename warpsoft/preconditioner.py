@@ -51,12 +51,13 @@ from kernels.precond import (cast_copy, gather_columns_kernel, grouped_gemm_kern
                              invert_diagonal_blocks, packed_symmetric_kernel, precond_kernels, row_dot_kernel,
                              tile_gemm_kernel)
 
+from .blas import RowsTimesMatrix
 from .errors import ModelError
 
 log = logging.getLogger("warpsoft")
 
 PRECONDITIONERS = ("auto", "block-jacobi", "rotated-rest-inverse", "rotated-two-level")
-DENSE_PRODUCTS = ("auto", "gemv", "packed", "gemm", "hodlr")
+DENSE_PRODUCTS = ("auto", "gemv", "packed", "gemm", "hodlr", "blas")
 
 
 class BlockJacobi:
@@ -176,7 +177,9 @@ class RotatedRestInverse:
             from shared memory, in the storage type: where it is not the state's, the robots' rows
             are converted to it and back around the product, two launches), "hodlr" (the same
             layout and conversions, over A_0^{-1}'s HODLR form: `hodlr_levels`, `hodlr_tol` below;
-            not taken by "auto" until measured on a GPU) or "auto" (gemm for
+            not taken by "auto" until measured on a GPU), "blas" (the same layout and conversions, the
+            product a library GEMM: cuBLAS through CuPy or PyTorch on CUDA, numpy's BLAS on the CPU,
+            warpsoft.blas; not taken by "auto" until measured on a GPU) or "auto" (gemm for
             batches of at least `gemm_min_robots` robots, in either storage type, packed for one
             robot, gemv otherwise: the fastest of each case on an H100, BENCHMARKS.md; for a
             1024-robot float64 batch gemm with the float64 inverse beat gemv by 1.41x in session
@@ -215,6 +218,8 @@ class RotatedRestInverse:
             (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops.
             1 (default): 4 was slower for a 1024-robot batch on an H100 (BENCHMARKS.md, session 7).
         block_dim: threads per block of the gemm product.
+        blas_backend: product="blas": warpsoft.blas.BLAS_BACKENDS ("auto": numpy on the CPU, on
+            CUDA CuPy if it imports, else PyTorch).
     """
 
     name = "rotated-rest-inverse"
@@ -223,7 +228,7 @@ class RotatedRestInverse:
     def __init__(self, solver, h, *, storage="float32", robots_per_thread=None, blocks=None, product="auto",
                  tile=(64, 64, 32), gemm_min_robots=64, block_dim=128, packed_block=32, packed_stage_x=False,
                  packed_blocks_per_group=1, gemm_split_k=1, hodlr_levels=3, hodlr_tol=1e-7,
-                 hodlr_max_k_tiles=8):
+                 hodlr_max_k_tiles=8, blas_backend="auto"):
         m = self.model = solver.model
         self.num_robots, self.robot_nodes = _same_mesh_blocks(m, blocks, self.name)
         n = 3 * self.robot_nodes
@@ -280,12 +285,12 @@ class RotatedRestInverse:
         self.rotations = NodalRotations(solver)
         self.R = self.rotations.R
         self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)  # the product A_0^{-1} R^T r, one vec3 per node
-        if product in ("gemm", "hodlr"):
+        if product in ("gemm", "hodlr", "blas"):
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
             self.split_k = int(gemm_split_k)
-            if self.split_k < 1 or self.split_k > -(-n // self.tile[2]):
+            if product != "blas" and (self.split_k < 1 or self.split_k > -(-n // self.tile[2])):
                 raise ModelError(f"gemm_split_k must be between 1 and the product's {-(-n // self.tile[2])} inner "
                                  f"tiles (n = {n} DOFs per robot, tile {self.tile}); got {gemm_split_k}")
             if product == "gemm":  # hodlr: its grouped kernel, from _build_hodlr
@@ -299,6 +304,9 @@ class RotatedRestInverse:
             if not same_type:
                 x, y = (wp.zeros((self.num_robots, n), dtype=pscalar, device=dev) for _ in range(2))
                 self.gemm_cast = (x, y, (self.gemm_rows.flatten(), x.flatten()), (y.flatten(), self.t2_rows.flatten()))
+            if product == "blas":
+                x, y = (self.gemm_rows, self.t2_rows) if same_type else self.gemm_cast[:2]
+                self.blas = RowsTimesMatrix(x, self.P, y, backend=blas_backend)
             self.fused_layout = LAYOUT_NODES
         else:
             # R^T r, DOF-major with the robots of a group interleaved (see kernels/precond.py)
@@ -401,7 +409,7 @@ class RotatedRestInverse:
         robots_per_group, the robots interleaved in one entry of t1)."""
         io = dict(y=self.t2, nodes_per_robot=self.robot_nodes, groups=self.groups,
                   robots_per_group=self.robots_per_thread)
-        if self.product in ("gemm", "hodlr"):
+        if self.product in ("gemm", "hodlr", "blas"):
             return dict(io, inp_nodes=self.gemm_in)
         return dict(io, inp_flat=self.t1_flat)
 
@@ -413,14 +421,16 @@ class RotatedRestInverse:
     def _product(self, S, F, tol_sq, cg_step):
         m = self.model
         n = 3 * self.robot_nodes
-        if self.product in ("gemm", "hodlr"):
+        if self.product in ("gemm", "hodlr", "blas"):
             tm, tn, tk = self.tile
             if self.gemm_cast is None:
                 x, y = self.gemm_rows, self.t2_rows
             else:
                 x, y, to_storage, to_state = self.gemm_cast
                 wp.launch(cast_copy, x.size, device=m.device, inputs=list(to_storage))
-            if self.product == "hodlr":  # every piece adds into y (and T) by tile atomics
+            if self.product == "blas":
+                self.blas()
+            elif self.product == "hodlr":  # every piece adds into y (and T) by tile atomics
                 xo, yo = x, y
                 if self.hodlr_order is not None:  # into the form's DOF order and back
                     order, inverse, x, y, gather = self.hodlr_perm
@@ -460,7 +470,7 @@ class RotatedRestInverse:
 
     def _matvec(self, x, y, z, alpha, beta):
         m, k = self.model, self.kernels
-        if self.product in ("gemm", "hodlr"):
+        if self.product in ("gemm", "hodlr", "blas"):
             wp.launch(k["rotate_transpose_nodes"], m.num_nodes, device=m.device, inputs=[self.R, x, self.gemm_in])
             self._product(None, None, 0.0, 0)
         else:
