@@ -105,10 +105,12 @@ def main(argv=None):
                          "per thread block)")
     ap.add_argument("--equilibrium-cache", default=None)
     ap.add_argument("--batch", type=int, default=1, help="robots in the batch (1: one robot, packed product)")
-    ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv", "hodlr"],
+    ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv", "hodlr", "blas"],
                     help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
-    ap.add_argument("--compare-products", nargs="*", default=["gemm", "hodlr"], choices=["gemm", "hodlr"],
-                    help="with --batch: also time these products alone (the inverse in the state's type)")
+    ap.add_argument("--compare-products", nargs="*", default=["gemm", "hodlr"],
+                    help="with --batch: also time these products alone, as product[:storage] (gemm, hodlr or "
+                         "blas: cuBLAS through CuPy or PyTorch; the inverse in the state's type unless storage, "
+                         "float32 or float64, says otherwise)")
     ap.add_argument("--hodlr-max-k-tiles", type=int, nargs="*", default=[8, 0],
                     help="the hodlr products compared (RotatedRestInverse hodlr_max_k_tiles; 0: no split)")
     ap.add_argument("--initial-guess", default="auto")
@@ -125,7 +127,7 @@ def main(argv=None):
         q_eq = layout.join([q_eq] * a.batch)
         u = np.random.default_rng(a.batch).uniform(0.0, 0.1, robot.num_cables)
         opts = dict(preconditioner_product=a.batch_product,
-                    preconditioner_storage=a.dtype if a.batch_product in ("gemm", "hodlr") else "float32")
+                    preconditioner_storage=a.dtype if a.batch_product in ("gemm", "hodlr", "blas") else "float32")
         a.packed = []
     sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, linear_solver="fused-cg",
                        preconditioner="rotated-rest-inverse", initial_positions=q_eq, initial_guess=a.initial_guess,
@@ -170,13 +172,19 @@ def main(argv=None):
     it_us = per_launch_us(lambda: cg.iteration(x), dev, a.reps)
     if a.batch > 1:
         row(f"dense product ({P0.product})", "the solver's", per_launch_us(cg._precondition, dev, a.reps))
-        compared = [(p, k) for p in a.compare_products for k in (a.hodlr_max_k_tiles if p == "hodlr" else [None])]
-        for product, k in compared:  # the batch's products side by side, on their own buffers
+        specs = [spec.partition(":")[::2] for spec in a.compare_products]
+        for product, storage in specs:
+            if product not in ("gemm", "hodlr", "blas") or storage not in ("", "float32", "float64"):
+                sys.exit(f"--compare-products {product}:{storage}: not gemm, hodlr or blas[:float32|float64]")
+        compared = [(p, st or a.dtype, k) for p, st in specs
+                    for k in (a.hodlr_max_k_tiles if p == "hodlr" else [None])]
+        for product, storage, k in compared:  # the batch's products side by side, on their own buffers
             opts = {} if k is None else dict(hodlr_max_k_tiles=k)
-            P = RotatedRestInverse(s, sim.dt, storage=a.dtype, product=product, **opts)
+            P = RotatedRestInverse(s, sim.dt, storage=storage, product=product, **opts)
             form = "" if product != "hodlr" else (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, padded "
                                                   f"{P.hodlr_form.padded_multiply_adds() / (3 * P.robot_nodes) ** 2:.2f} "
                                                   f"n^2 multiply-adds, <= {k or 'all'} k-tiles per block")
+            form = f", {P.blas.backend}" if product == "blas" else form
             row(f"dense product ({product})", f"{P.storage}{form}",
                 per_launch_us(lambda: P.fused_product(cg.S, cg.F, a.tol ** 2), dev, a.reps))
     row("iteration (the solver's own)", f"{cg.matvec}, {cg.block_dim} threads per block", it_us)

@@ -14,7 +14,9 @@ definite, of the trunk's size): the timing does not depend on the values. Run it
 
 A fifth field splits the inner dimension over that many thread blocks per output tile, their
 partial tiles added by atomics (tile_gemm_kernel split_k; the output zeroed before each product,
-inside the timed launch sequence).
+inside the timed launch sequence). The precision "blas" times the library GEMM instead
+(warpsoft.blas, product="blas": cuBLAS through CuPy or PyTorch on CUDA, numpy's BLAS on the CPU),
+its third field the backend: float64:blas:auto, float32:blas:cupy, float64:blas:torch.
 """
 from __future__ import annotations
 
@@ -27,17 +29,18 @@ import warp as wp
 
 sys.path.insert(0, __file__.rsplit("/scripts/", 1)[0])  # kernels/ from a checkout
 from kernels.precond import tile_gemm_kernel  # noqa: E402
+from warpsoft.blas import RowsTimesMatrix  # noqa: E402
 
-DEFAULT_VARIANTS = [  # the most telling first (a run cut short keeps them; each compiles for ~40 s on an H100)
-    "float32:default:64x64x32:128", "float32:default:64x64x32:128:4", "float64:default:64x64x32:128",
+DEFAULT_VARIANTS = [  # the most telling first (a run cut short keeps them; each tile compiles for ~40 s on an H100)
+    "float64:blas:auto", "float32:blas:auto", "float32:default:64x64x32:128", "float32:default:64x64x32:128:4",
+    "float64:default:64x64x32:128",
     "float64:default:64x64x32:128:4", "float32:default:128x64x32:256", "float32:default:64x64x32:128:8",
     "float32:tf32:64x64x32:128",
 ]
 
 
-def time_product(kernel, X, P, Y, tile, block_dim, device, repeats, split_k=1):
-    """Median seconds of one product Y = X P by `kernel` (synchronised each time; with split_k > 1
-    Y is zeroed first, as the preconditioner does)."""
+def tile_product(kernel, X, P, Y, tile, block_dim, device, split_k=1):
+    """Y = X P by the tile `kernel` (with split_k > 1 Y is zeroed first, as the preconditioner does)."""
     tm, tn, tk = tile
     B, n = X.shape
     dims = [-(-B // tm), -(-n // tn)] + ([split_k] if split_k > 1 else [])
@@ -47,7 +50,11 @@ def time_product(kernel, X, P, Y, tile, block_dim, device, repeats, split_k=1):
         if split_k > 1:
             Y.zero_()
         wp.launch_tiled(kernel, dim=dims, block_dim=block_dim, device=device, inputs=args)
+    return product
 
+
+def time_product(product, device, repeats):
+    """Median seconds of one call of `product` (synchronised each time; the first, untimed, compiles)."""
     product()  # compile, load
     wp.synchronize_device(device)
     ts = []
@@ -59,6 +66,10 @@ def time_product(kernel, X, P, Y, tile, block_dim, device, repeats, split_k=1):
     return float(np.median(ts))
 
 
+def label(tile):
+    return tile if isinstance(tile, str) else "x".join(map(str, tile))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
@@ -66,7 +77,7 @@ def main(argv=None):
     ap.add_argument("--dofs", type=int, default=2127, help="n (2127: the 709-node trunk)")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--variants", nargs="*", default=DEFAULT_VARIANTS,
-                    help="state type:precision:robotsxDOFsxinner:threads[:split_k]")
+                    help="state type:precision:robotsxDOFsxinner:threads[:split_k], or state type:blas:backend")
     a = ap.parse_args(argv)
     wp.init()
     dev = wp.get_device(a.device)
@@ -82,9 +93,10 @@ def main(argv=None):
     print("| state | precision | tile (robots x DOFs x inner) | threads | split k | ms | TFLOP/s | max error / (|X| |P|) |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for spec in a.variants:
-        dtype, precision, tile, threads, *split = spec.split(":")
-        split = int(split[0]) if split else 1
-        tile = tuple(int(t) for t in tile.split("x"))
+        dtype, precision, tile, *rest = spec.split(":")
+        threads = rest[0] if precision != "blas" else "-"
+        split = int(rest[1]) if len(rest) > 1 else 1
+        tile = tile if precision == "blas" else tuple(int(t) for t in tile.split("x"))
         scalar = wp.float32 if dtype == "float32" else wp.float64
         npd = np.float32 if dtype == "float32" else np.float64
         Xr, Pr = X64.astype(npd), P64.astype(npd)
@@ -92,16 +104,21 @@ def main(argv=None):
         P = wp.array(Pr, dtype=scalar, device=dev)
         Y = wp.zeros((B, n), dtype=scalar, device=dev)
         try:
-            kernel = tile_gemm_kernel(scalar, *tile, precision, split_k=split)
-            sec = time_product(kernel, X, P, Y, tile, int(threads), dev, a.repeats, split)
+            if precision == "blas":  # the tile field names the backend
+                f = RowsTimesMatrix(X, P, Y, backend=tile)
+                product, tile = f, f.backend
+            else:
+                kernel = tile_gemm_kernel(scalar, *tile, precision, split_k=split)
+                product = tile_product(kernel, X, P, Y, tile, int(threads), dev, split)
+            sec = time_product(product, dev, a.repeats)
         except Exception as e:  # noqa: BLE001 - a tile that does not compile for this card: report, go on
-            print(f"| {dtype} | {precision} | {'x'.join(map(str, tile))} | {threads} | {split} | failed: "
+            print(f"| {dtype} | {precision} | {label(tile)} | {threads} | {split} | failed: "
                   f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:160]} | | |", flush=True)
             continue
         exact = Xr.astype(np.float64) @ Pr.astype(np.float64)
         scale = np.abs(Xr.astype(np.float64)) @ np.abs(Pr.astype(np.float64))
         err = float(np.max(np.abs(Y.numpy() - exact) / scale))
-        print(f"| {dtype} | {precision} | {'x'.join(map(str, tile))} | {threads} | {split} | {1e3 * sec:.3f} | "
+        print(f"| {dtype} | {precision} | {label(tile)} | {threads} | {split} | {1e3 * sec:.3f} | "
               f"{flops / sec / 1e12:.2f} | {err:.2e} |", flush=True)
 
 

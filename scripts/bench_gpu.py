@@ -172,6 +172,17 @@ def gemm_options(specs, dtype):
     return out
 
 
+def blas_options(specs):
+    """(storage, RotatedRestInverse options: blas_backend) of each "storage[:backend]" in `specs`."""
+    out = []
+    for spec in specs:
+        storage, _, backend = spec.partition(":")
+        if storage not in ("float32", "float64"):
+            raise ValueError(f"--blas {spec}: the storage must be float32 or float64")
+        out.append((storage, dict(blas_backend=backend or "auto")))
+    return out
+
+
 def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),), two_level=()):
     """(linear solver, preconditioner, dense product, graph, fused-cg options) compared for one robot: on the CPU its
     default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
@@ -208,8 +219,16 @@ def main(argv=None):
     ap.add_argument("--batch-meshes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"],
-                    choices=["gemv", "packed", "gemm", "hodlr"],
-                    help="the batches' dense preconditioner products compared on CUDA")
+                    choices=["gemv", "packed", "gemm", "hodlr", "blas"],
+                    help="the batches' dense preconditioner products compared on CUDA (blas: cuBLAS through CuPy "
+                         "or PyTorch, warpsoft.blas; its variants: --blas)")
+    ap.add_argument("--cpu-batch-variants", action="store_true",
+                    help="on the CPU, time the batches' Warp-solver variants (--solvers, --products, ...) as on "
+                         "CUDA, instead of the CPU default solver (Warp's CPU kernels run on one core)")
+    ap.add_argument("--blas", nargs="*", default=["float64:auto"],
+                    help="the blas product's variants compared, as storage[:backend] (storage: float32 or "
+                         "float64, the stored inverse's type and the GEMM's; backend: warpsoft.blas.BLAS_BACKENDS, "
+                         "default auto)")
     ap.add_argument("--single-products", nargs="*", default=["-", "gemv", "packed"], choices=["-", "gemv", "packed"],
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
                          "rotated rest inverse's products); --two-level adds the two-level ones")
@@ -336,17 +355,19 @@ def main(argv=None):
                 # gemm: the stored inverse in the state's type unless a --gemm variant says otherwise
                 # fused-cg once per --cg-matvec (a thread per node row, per nonzero block: coalesced reads, or per upper block)
                 matvecs = lambda solver: a.cg_matvec if solver == "fused-cg" else ["rows"]
-                configs = [(None, None, None, None, {}, "rows", a.initial_guess[0], "atomic")] if dev.is_cpu else [
+                cpu_default = dev.is_cpu and not a.cpu_batch_variants
+                configs = [(None, None, None, None, {}, "rows", a.initial_guess[0], "atomic")] if cpu_default else [
                     (solver, "rotated-rest-inverse", p, storage, g, mv, guess, asm)
                     for asm in a.assembly for guess in a.initial_guess
                     for solver in a.solvers for mv in matvecs(solver) for p in a.products
-                    for storage, g in (gemm_options(a.gemm, dtype) if p in ("gemm", "hodlr") else [("float32", {})])
+                    for storage, g in (gemm_options(a.gemm, dtype) if p in ("gemm", "hodlr")
+                                       else blas_options(a.blas) if p == "blas" else [("float32", {})])
                     if p == "hodlr" or "hodlr_max_k_tiles" not in g] + [
                     (solver, "rotated-two-level", k, None, {}, mv, guess, asm) for asm in a.assembly
                     for guess in a.initial_guess for solver in a.solvers for mv in matvecs(solver)
                     for k in a.two_level]
                 opts = guess_options(a.initial_guess[0])
-                if not dev.is_cpu:
+                if not cpu_default:
                     opts.update(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
                 sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
@@ -378,6 +399,8 @@ def main(argv=None):
                                 f"<= {P.hodlr_max_k_tiles or 'all'} k-tiles per block"
                                 if product == "hodlr" else "")
                         product = f"{product} ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split}{form})"
+                    if product == "blas":
+                        product = f"blas ({P.blas.backend}, {P.storage})"
                     if sim.solver.assembly != "atomic":
                         product = f"{product}, {sim.solver.assembly} assembly"
                     g = sim.solver.guess

@@ -17,10 +17,12 @@
 # --cache DIR --out .gpu/kcache.tar.xz (sm_90 CUBIN, what Warp loads on the lent H100s and H200s).
 #
 # Plans, each ending well inside a 600 s call (T* override the timeouts, in seconds):
-#   full   the 20k and 100k-tet trunks (the scaling target), the batch's products (hodlr, gemm;
+#   full   the 20k and 100k-tet trunks (the scaling target), the library GEMM (cuBLAS) against the tile
+#          product, alone and in the batch, the batch's products (hodlr, gemm;
 #          split and unsplit), each launch alone, the gather assembly and the upper matvec end to
 #          end, the float32 batch
-#   short  the large trunks, the batch's products, each launch alone
+#   short  the large trunks, the library GEMM, the batch's products, each launch alone
+#   blas   the library GEMM alone (cuBLAS through CuPy and PyTorch against the tile product), ~2 minutes
 #   last   the batch's two products end to end, each launch alone
 #   large  the large trunks alone (the scaling target), for a call of ~2 minutes
 #   tests  the device-parametrised tests never run on a GPU, then on the large trunks block Jacobi, the
@@ -45,9 +47,19 @@ batch_products() {  # $1: steps; $2: gemm specs
     timeout "${T1:-175}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm --gemm $2 \
         --assembly atomic --steps "$1" --json "$OUT/batch64.json" 2>&1 | tee "$OUT/batch64.log"
 }
+blas() {  # cuBLAS (warpsoft.blas) against the tile product, alone and in the batch; processes of their own, so
+    # that a CUDA graph capture the library breaks costs no other figure
+    timeout "${T8:-40}" python3 scripts/bench_gemm.py --device cuda:0 --repeats 10 --variants float64:blas:cupy \
+        float32:blas:cupy float64:blas:torch float32:blas:torch float32:default:64x64x32:128 \
+        float64:default:64x64x32:128 2>&1 | tee "$OUT/gemm.log"
+    timeout "${T7:-90}" python3 scripts/bench_gpu.py $B --dtypes float64 --products blas gemm \
+        --blas float64:cupy float32:cupy float64:torch --gemm 64x64x32:128:float32 --steps 10 \
+        --json "$OUT/blas.json" 2>&1 | tee "$OUT/blas.log"
+}
 breakdown() {
     timeout "${T2:-80}" python3 scripts/bench_cg_breakdown.py --device cuda:0 --size 700 --batch 1024 --reps 10 \
-        --steps 3 --block-dims 256 --dtype float64 --compare-products gemm hodlr --hodlr-max-k-tiles 8 0 \
+        --steps 3 --block-dims 256 --dtype float64 --compare-products gemm hodlr blas blas:float32 \
+        --hodlr-max-k-tiles 8 0 \
         --assembly atomic gather --packed --equilibrium-cache $E 2>&1 | tee "$OUT/breakdown.log"
 }
 large() {  # $1: extra options
@@ -62,11 +74,12 @@ history() {  # the projected guess over 8 and 16 solutions, timed after 40 steps
 tests() {  # $1: seconds for the tests; precompile_cuda.py's TEST_FILES are these files
     timeout "$1" python3 -m pytest -v -p no:cacheprovider -k cuda tests/test_hodlr.py tests/test_assembly.py \
         tests/test_preconditioner.py tests/test_fem.py tests/test_cable.py tests/test_dynamics.py \
-        tests/test_feedback.py tests/test_fused_cg.py 2>&1 | tee "$OUT/tests.log"
+        tests/test_feedback.py tests/test_fused_cg.py tests/test_blas.py 2>&1 | tee "$OUT/tests.log"
 }
 case "$plan" in
     full|all)
         large "--single-products -"
+        blas
         batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
         breakdown
         timeout "${T4:-85}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm \
@@ -80,16 +93,19 @@ case "$plan" in
     full) ;;
     short)
         T3=${T3:-90} large "--single-products -"
+        T7=${T7:-70} blas
         T1=${T1:-150} batch_products 10 "64x64x32:128:float32 64x64x32:128:float32:h0"
         T2=${T2:-75} breakdown ;;
     large)
         T3=${T3:-90} large "--single-products -" ;;
+    blas)
+        blas ;;
     last)
         T1=${T1:-110} batch_products 5 "64x64x32:128:float32"
         T2=${T2:-60} breakdown ;;
     tests)
         tests "${T1:-300}"
         T3=${T3:-200} large "--single-products - packed --dense-max-dofs 15000 --two-level 64" -twolevel ;;
-    *) echo "unknown plan $plan: full, all, short, last, large or tests" >&2; exit 2 ;;
+    *) echo "unknown plan $plan: full, all, short, last, large, blas or tests" >&2; exit 2 ;;
 esac
 tar cf - --exclude=./1.20.1/lto -C /tmp/wcache . | xz -T8 -6 > "$OUT/kcache.tar.xz" && ls -la "$OUT/kcache.tar.xz"

@@ -40,7 +40,8 @@ from bench_gpu import equilibrium_positions, gemm_options, robot_for
 
 # the test files of device_session.sh's "tests" plan (its tests(): keep the two lists the same)
 TEST_FILES = ["tests/test_hodlr.py", "tests/test_assembly.py", "tests/test_preconditioner.py", "tests/test_fem.py",
-              "tests/test_cable.py", "tests/test_dynamics.py", "tests/test_feedback.py", "tests/test_fused_cg.py"]
+              "tests/test_cable.py", "tests/test_dynamics.py", "tests/test_feedback.py", "tests/test_fused_cg.py",
+              "tests/test_blas.py"]
 
 
 class LaunchRecorder:
