@@ -109,7 +109,7 @@ def main(argv=None):
                     help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
     ap.add_argument("--compare-products", nargs="*", default=["gemm", "hodlr"],
                     help="with --batch: also time these products alone, as product[:storage] (gemm, hodlr or "
-                         "blas: cuBLAS through CuPy or PyTorch; the inverse in the state's type unless storage, "
+                         "blas: cuBLAS, warpsoft.blas; the inverse in the state's type unless storage, "
                          "float32 or float64, says otherwise)")
     ap.add_argument("--hodlr-max-k-tiles", type=int, nargs="*", default=[8, 0],
                     help="the hodlr products compared (RotatedRestInverse hodlr_max_k_tiles; 0: no split)")

@@ -15,8 +15,8 @@ definite, of the trunk's size): the timing does not depend on the values. Run it
 A fifth field splits the inner dimension over that many thread blocks per output tile, their
 partial tiles added by atomics (tile_gemm_kernel split_k; the output zeroed before each product,
 inside the timed launch sequence). The precision "blas" times the library GEMM instead
-(warpsoft.blas, product="blas": cuBLAS through CuPy or PyTorch on CUDA, numpy's BLAS on the CPU),
-its third field the backend: float64:blas:auto, float32:blas:cupy, float64:blas:torch.
+(warpsoft.blas, product="blas": cuBLAS on CUDA, numpy's BLAS on the CPU), its third field the
+backend: float64:blas:auto, float64:blas:cublas, float32:blas:cupy, float64:blas:torch.
 """
 from __future__ import annotations
 

@@ -220,8 +220,8 @@ def main(argv=None):
     ap.add_argument("--dense-max-dofs", type=int, default=12000)
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"],
                     choices=["gemv", "packed", "gemm", "hodlr", "blas"],
-                    help="the batches' dense preconditioner products compared on CUDA (blas: cuBLAS through CuPy "
-                         "or PyTorch, warpsoft.blas; its variants: --blas)")
+                    help="the batches' dense preconditioner products compared on CUDA (blas: cuBLAS, "
+                         "warpsoft.blas; its variants: --blas)")
     ap.add_argument("--cpu-batch-variants", action="store_true",
                     help="on the CPU, time the batches' Warp-solver variants (--solvers, --products, ...) as on "
                          "CUDA, instead of the CPU default solver (Warp's CPU kernels run on one core)")

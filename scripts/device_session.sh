@@ -22,7 +22,8 @@
 #          split and unsplit), each launch alone, the gather assembly and the upper matvec end to
 #          end, the float32 batch
 #   short  the large trunks, the library GEMM, the batch's products, each launch alone
-#   blas   the library GEMM alone (cuBLAS through CuPy and PyTorch against the tile product), ~2 minutes
+#   blas   the library GEMM alone (cuBLAS by ctypes, through CuPy and through PyTorch, against the tile
+#          product), ~2 minutes
 #   last   the batch's two products end to end, each launch alone
 #   large  the large trunks alone (the scaling target), for a call of ~2 minutes
 #   tests  the device-parametrised tests never run on a GPU, then on the large trunks block Jacobi, the
@@ -48,12 +49,14 @@ batch_products() {  # $1: steps; $2: gemm specs
         --assembly atomic --steps "$1" --json "$OUT/batch64.json" 2>&1 | tee "$OUT/batch64.log"
 }
 blas() {  # cuBLAS (warpsoft.blas) against the tile product, alone and in the batch; processes of their own, so
-    # that a CUDA graph capture the library breaks costs no other figure
-    timeout "${T8:-40}" python3 scripts/bench_gemm.py --device cuda:0 --repeats 10 --variants float64:blas:cupy \
-        float32:blas:cupy float64:blas:torch float32:blas:torch float32:default:64x64x32:128 \
+    # that a CUDA graph capture the library breaks costs no other figure; first its tests (each backend inside
+    # a captured capture_while body)
+    timeout "${T9:-60}" python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_blas.py 2>&1 | tee "$OUT/blas_tests.log"
+    timeout "${T8:-40}" python3 scripts/bench_gemm.py --device cuda:0 --repeats 10 --variants float64:blas:cublas \
+        float32:blas:cublas float64:blas:cupy float64:blas:torch float32:default:64x64x32:128 \
         float64:default:64x64x32:128 2>&1 | tee "$OUT/gemm.log"
     timeout "${T7:-90}" python3 scripts/bench_gpu.py $B --dtypes float64 --products blas gemm \
-        --blas float64:cupy float32:cupy float64:torch --gemm 64x64x32:128:float32 --steps 10 \
+        --blas float64:cublas float32:cublas float64:cupy float64:torch --gemm 64x64x32:128:float32 --steps 10 \
         --json "$OUT/blas.json" 2>&1 | tee "$OUT/blas.log"
 }
 breakdown() {

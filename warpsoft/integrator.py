@@ -89,7 +89,7 @@ class ImplicitEuler:
             warpsoft.preconditioner.DENSE_PRODUCTS ("auto", "gemv", "packed": half the bytes,
             "gemm": a tiled matrix-matrix product over the robots of a batch, "hodlr": the same
             over the inverse's hierarchically compressed form, "blas": the matrix-matrix product
-            by a library GEMM, cuBLAS through CuPy or PyTorch on CUDA, numpy's on the CPU; see
+            by a library GEMM, cuBLAS on CUDA, numpy's on the CPU (warpsoft.blas); see
             warpsoft.preconditioner.RotatedRestInverse).
         cg_unroll: of "fused-cg", CG iterations per test of its device loop's condition
             (warpsoft.fused_cg.FusedCG; 2: the fastest of 1, 2, 4 for the 1577-node trunk on an H100).

@@ -178,7 +178,7 @@ class RotatedRestInverse:
             are converted to it and back around the product, two launches), "hodlr" (the same
             layout and conversions, over A_0^{-1}'s HODLR form: `hodlr_levels`, `hodlr_tol` below;
             not taken by "auto" until measured on a GPU), "blas" (the same layout and conversions, the
-            product a library GEMM: cuBLAS through CuPy or PyTorch on CUDA, numpy's BLAS on the CPU,
+            product a library GEMM: cuBLAS on CUDA (by ctypes, or through CuPy or PyTorch), numpy's BLAS on the CPU,
             warpsoft.blas; not taken by "auto" until measured on a GPU) or "auto" (gemm for
             batches of at least `gemm_min_robots` robots, in either storage type, packed for one
             robot, gemv otherwise: the fastest of each case on an H100, BENCHMARKS.md; for a
@@ -218,8 +218,8 @@ class RotatedRestInverse:
             (kernels/precond.py tile_gemm_kernel split_k): more blocks in flight for the same flops.
             1 (default): 4 was slower for a 1024-robot batch on an H100 (BENCHMARKS.md, session 7).
         block_dim: threads per block of the gemm product.
-        blas_backend: product="blas": warpsoft.blas.BLAS_BACKENDS ("auto": numpy on the CPU, on
-            CUDA CuPy if it imports, else PyTorch).
+        blas_backend: product="blas": warpsoft.blas.BLAS_BACKENDS ("auto": numpy on the CPU; on
+            CUDA cublas where libcublas loads, else CuPy if it imports, else PyTorch).
     """
 
     name = "rotated-rest-inverse"
