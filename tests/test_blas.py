@@ -106,3 +106,11 @@ def test_colmajor_arguments_compute_the_row_major_product(rows, inner, cols):
     colmajor_gemm(a["m"], a["n"], a["k"], buffers[a["A"]], a["lda"], buffers[a["B"]], a["ldb"],
                   buffers[a["C"]], a["ldc"])
     np.testing.assert_allclose(buffers["Y"].reshape(rows, cols), X @ P, rtol=1e-12, atol=1e-12)
+
+
+def test_a_libcublas_path_that_does_not_load_is_named(monkeypatch, tmp_path):
+    from warpsoft.blas import load_libcublas
+
+    monkeypatch.setenv("WARPSOFT_LIBCUBLAS", str(tmp_path / "libcublas.so.99"))
+    with pytest.raises(ModelError, match=r"WARPSOFT_LIBCUBLAS=.*libcublas\.so\.99 does not load"):
+        load_libcublas()
