@@ -41,7 +41,7 @@ import warpsoft as ws
 from warpsoft.batch import batch
 from warpsoft.fused_cg import FusedCG
 from warpsoft.integrator import ImplicitEuler
-from warpsoft.preconditioner import RotatedRestInverse
+from warpsoft.preconditioner import ROW_PRODUCTS, RotatedRestInverse
 
 from bench_gpu import equilibrium_positions, robot_for
 from bench_step import time_steps
@@ -127,7 +127,7 @@ def main(argv=None):
         q_eq = layout.join([q_eq] * a.batch)
         u = np.random.default_rng(a.batch).uniform(0.0, 0.1, robot.num_cables)
         opts = dict(preconditioner_product=a.batch_product,
-                    preconditioner_storage=a.dtype if a.batch_product in ("gemm", "hodlr", "blas") else "float32")
+                    preconditioner_storage=a.dtype if a.batch_product in ROW_PRODUCTS else "float32")
         a.packed = []
     sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, linear_solver="fused-cg",
                        preconditioner="rotated-rest-inverse", initial_positions=q_eq, initial_guess=a.initial_guess,
@@ -174,17 +174,20 @@ def main(argv=None):
         row(f"dense product ({P0.product})", "the solver's", per_launch_us(cg._precondition, dev, a.reps))
         specs = [spec.partition(":")[::2] for spec in a.compare_products]
         for product, storage in specs:
-            if product not in ("gemm", "hodlr", "blas") or storage not in ("", "float32", "float64"):
+            if product not in ROW_PRODUCTS or storage not in ("", "float32", "float64"):
                 sys.exit(f"--compare-products {product}:{storage}: not gemm, hodlr or blas[:float32|float64]")
         compared = [(p, st or a.dtype, k) for p, st in specs
                     for k in (a.hodlr_max_k_tiles if p == "hodlr" else [None])]
         for product, storage, k in compared:  # the batch's products side by side, on their own buffers
             opts = {} if k is None else dict(hodlr_max_k_tiles=k)
             P = RotatedRestInverse(s, sim.dt, storage=storage, product=product, **opts)
-            form = "" if product != "hodlr" else (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, padded "
-                                                  f"{P.hodlr_form.padded_multiply_adds() / (3 * P.robot_nodes) ** 2:.2f} "
-                                                  f"n^2 multiply-adds, <= {k or 'all'} k-tiles per block")
-            form = f", {P.blas.backend}" if product == "blas" else form
+            form = ""
+            if product == "hodlr":
+                form = (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, padded "
+                        f"{P.hodlr_form.padded_multiply_adds() / (3 * P.robot_nodes) ** 2:.2f} "
+                        f"n^2 multiply-adds, <= {k or 'all'} k-tiles per block")
+            elif product == "blas":
+                form = f", {P.blas.backend}"
             row(f"dense product ({product})", f"{P.storage}{form}",
                 per_launch_us(lambda: P.fused_product(cg.S, cg.F, a.tol ** 2), dev, a.reps))
     row("iteration (the solver's own)", f"{cg.matvec}, {cg.block_dim} threads per block", it_us)

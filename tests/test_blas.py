@@ -26,7 +26,7 @@ def device_backends(device):
             x, P, y = (wp.zeros((1, 1), dtype=wp.float64, device=device) for _ in range(3))
             RowsTimesMatrix(x, P, y, backend=backend)
             out.append(backend)
-        except (ModelError, ImportError):
+        except ModelError:  # the library is not installed here
             continue
     return out
 
@@ -114,3 +114,10 @@ def test_a_libcublas_path_that_does_not_load_is_named(monkeypatch, tmp_path):
     monkeypatch.setenv("WARPSOFT_LIBCUBLAS", str(tmp_path / "libcublas.so.99"))
     with pytest.raises(ModelError, match=r"WARPSOFT_LIBCUBLAS=.*libcublas\.so\.99 does not load"):
         load_libcublas()
+
+
+def test_a_backend_library_that_does_not_import_says_how_to_install_it():
+    from warpsoft.blas import _import
+
+    with pytest.raises(ModelError, match="needs no_such_blas_module, which does not import here.*: pip install it"):
+        _import("no_such_blas_module", "pip install it")

@@ -99,7 +99,8 @@ class RowsTimesMatrix:
     def _cublas(self, x, P, y):
         lib = load_libcublas()
         scalar = ctypes.c_double if x.dtype == wp.float64 else ctypes.c_float
-        gemm = lib.cublasDgemm_v2 if x.dtype == wp.float64 else lib.cublasSgemm_v2
+        name = "cublasDgemm" if x.dtype == wp.float64 else "cublasSgemm"
+        gemm = getattr(lib, f"{name}_v2")
         gemm.restype = ctypes.c_int
         gemm.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int,
                          ctypes.POINTER(scalar), ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_int,
@@ -125,11 +126,11 @@ class RowsTimesMatrix:
                     _cublas_check(lib.cublasSetWorkspace_v2(handle, ctypes.c_void_p(self._workspace.ptr),
                                                             ctypes.c_size_t(self.workspace_bytes)), "cublasSetWorkspace")
                     bound["stream"] = stream
-                _cublas_check(gemm(*args), "cublasDgemm" if x.dtype == wp.float64 else "cublasSgemm")
+                _cublas_check(gemm(*args), name)
         return call
 
     def _cupy(self, x, P, y):
-        import cupy as cp
+        cp = _import("cupy", "pip install cupy-cuda12x or cupy-cuda13x, matching the CUDA driver")
 
         ordinal = self.device.ordinal
         with cp.cuda.Device(ordinal):
@@ -145,7 +146,7 @@ class RowsTimesMatrix:
         return call
 
     def _torch(self, x, P, y):
-        import torch
+        torch = _import("torch", "pip install torch")
 
         xv, Pv, yv = (wp.to_torch(a) for a in (x, P, y))  # no copies
         dev = torch.device("cuda", self.device.ordinal)
@@ -166,6 +167,15 @@ def colmajor_gemm_args(rows, inner, cols):
     column-major is its transpose, so Y^T = P^T X^T, with A the buffer of P (lda = cols), B that of X
     (ldb = inner) and C that of Y (ldc = cols)."""
     return dict(m=cols, n=rows, k=inner, A="P", lda=cols, B="X", ldb=inner, C="Y", ldc=cols)
+
+
+def _import(module, how):
+    """The module, or ModelError saying how to install it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise ModelError(f"blas backend {module!r} needs {module}, which does not import here ({e}): {how}, "
+                         "or use backend 'cublas' or 'auto'") from e
 
 
 def _cublas_check(status, what):

@@ -58,6 +58,9 @@ log = logging.getLogger("warpsoft")
 
 PRECONDITIONERS = ("auto", "block-jacobi", "rotated-rest-inverse", "rotated-two-level")
 DENSE_PRODUCTS = ("auto", "gemv", "packed", "gemm", "hodlr", "blas")
+# the dense products that take the robots' rotated residuals as the rows of a B x n matrix (gemm_rows),
+# in the inverse's storage type, and write t2 the same way
+ROW_PRODUCTS = ("gemm", "hodlr", "blas")
 
 
 class BlockJacobi:
@@ -285,7 +288,7 @@ class RotatedRestInverse:
         self.rotations = NodalRotations(solver)
         self.R = self.rotations.R
         self.t2 = wp.zeros(N, dtype=m.vec3, device=dev)  # the product A_0^{-1} R^T r, one vec3 per node
-        if product in ("gemm", "hodlr", "blas"):
+        if product in ROW_PRODUCTS:
             # R^T r of robot b as row b of a B x n matrix (the nodes are robot-major), times A_0^{-1}
             self.tile = tuple(int(t) for t in tile)
             self.block_dim = int(block_dim)
@@ -409,7 +412,7 @@ class RotatedRestInverse:
         robots_per_group, the robots interleaved in one entry of t1)."""
         io = dict(y=self.t2, nodes_per_robot=self.robot_nodes, groups=self.groups,
                   robots_per_group=self.robots_per_thread)
-        if self.product in ("gemm", "hodlr", "blas"):
+        if self.product in ROW_PRODUCTS:
             return dict(io, inp_nodes=self.gemm_in)
         return dict(io, inp_flat=self.t1_flat)
 
@@ -421,7 +424,7 @@ class RotatedRestInverse:
     def _product(self, S, F, tol_sq, cg_step):
         m = self.model
         n = 3 * self.robot_nodes
-        if self.product in ("gemm", "hodlr", "blas"):
+        if self.product in ROW_PRODUCTS:
             tm, tn, tk = self.tile
             if self.gemm_cast is None:
                 x, y = self.gemm_rows, self.t2_rows
@@ -470,7 +473,7 @@ class RotatedRestInverse:
 
     def _matvec(self, x, y, z, alpha, beta):
         m, k = self.model, self.kernels
-        if self.product in ("gemm", "hodlr", "blas"):
+        if self.product in ROW_PRODUCTS:
             wp.launch(k["rotate_transpose_nodes"], m.num_nodes, device=m.device, inputs=[self.R, x, self.gemm_in])
             self._product(None, None, 0.0, 0)
         else:
