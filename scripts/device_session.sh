@@ -26,6 +26,8 @@
 #          product), ~2 minutes
 #   last   the batch's two products end to end, each launch alone
 #   large  the large trunks alone (the scaling target), for a call of ~2 minutes
+#   mini   the large trunks, then the 1024-robot batch with cuBLAS against the tile product and the
+#          library's captured tests, for a call of ~4 minutes when little device time is left
 #   tests  the device-parametrised tests never run on a GPU, then on the large trunks block Jacobi, the
 #          two-level preconditioner and (20k tets: the dense inverse fits) the packed rotated rest inverse
 #   all    full, then tests in the time left of a 570 s call (ALL_S overrides the 570)
@@ -103,12 +105,18 @@ case "$plan" in
         T3=${T3:-90} large "--single-products -" ;;
     blas)
         blas ;;
+    mini)
+        T3=${T3:-90} large "--single-products -"
+        timeout "${T7:-90}" python3 scripts/bench_gpu.py $B --dtypes float64 --products blas gemm \
+            --blas float64:cublas float32:cublas --gemm 64x64x32:128:float32 --steps 10 \
+            --json "$OUT/blas.json" 2>&1 | tee "$OUT/blas.log"
+        timeout "${T9:-50}" python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_blas.py 2>&1 | tee "$OUT/blas_tests.log" ;;
     last)
         T1=${T1:-110} batch_products 5 "64x64x32:128:float32"
         T2=${T2:-60} breakdown ;;
     tests)
         tests "${T1:-300}"
         T3=${T3:-200} large "--single-products - packed --dense-max-dofs 15000 --two-level 64" -twolevel ;;
-    *) echo "unknown plan $plan: full, all, short, last, large, blas or tests" >&2; exit 2 ;;
+    *) echo "unknown plan $plan: full, all, short, last, large, mini, blas or tests" >&2; exit 2 ;;
 esac
 tar cf - --exclude=./1.20.1/lto -C /tmp/wcache . | xz -T8 -6 > "$OUT/kcache.tar.xz" && ls -la "$OUT/kcache.tar.xz"
