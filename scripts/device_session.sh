@@ -50,16 +50,20 @@ batch_products() {  # $1: steps; $2: gemm specs
     timeout "${T1:-175}" python3 scripts/bench_gpu.py $B --dtypes float64 --products hodlr gemm --gemm $2 \
         --assembly atomic --steps "$1" --json "$OUT/batch64.json" 2>&1 | tee "$OUT/batch64.log"
 }
-blas() {  # cuBLAS (warpsoft.blas) against the tile product, alone and in the batch; processes of their own, so
-    # that a CUDA graph capture the library breaks costs no other figure; first its tests (each backend inside
-    # a captured capture_while body)
+blas_tests() {  # warpsoft.blas's CUDA tests: each backend inside a captured capture_while body
     timeout "${T9:-60}" python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_blas.py 2>&1 | tee "$OUT/blas_tests.log"
+}
+blas_batch() {  # $1: the --blas variants of the 1024-robot batch, against the tile product
+    timeout "${T7:-90}" python3 scripts/bench_gpu.py $B --dtypes float64 --products blas gemm \
+        --blas $1 --gemm 64x64x32:128:float32 --steps 10 --json "$OUT/blas.json" 2>&1 | tee "$OUT/blas.log"
+}
+blas() {  # cuBLAS (warpsoft.blas) against the tile product, alone and in the batch; processes of their own, so
+    # that a CUDA graph capture the library breaks costs no other figure; first its tests
+    blas_tests
     timeout "${T8:-40}" python3 scripts/bench_gemm.py --device cuda:0 --repeats 10 --variants float64:blas:cublas \
         float32:blas:cublas float64:blas:cupy float64:blas:torch float32:default:64x64x32:128 \
         float64:default:64x64x32:128 2>&1 | tee "$OUT/gemm.log"
-    timeout "${T7:-90}" python3 scripts/bench_gpu.py $B --dtypes float64 --products blas gemm \
-        --blas float64:cublas float32:cublas float64:cupy float64:torch --gemm 64x64x32:128:float32 --steps 10 \
-        --json "$OUT/blas.json" 2>&1 | tee "$OUT/blas.log"
+    blas_batch "float64:cublas float32:cublas float64:cupy float64:torch"
 }
 breakdown() {
     timeout "${T2:-80}" python3 scripts/bench_cg_breakdown.py --device cuda:0 --size 700 --batch 1024 --reps 10 \
@@ -107,10 +111,8 @@ case "$plan" in
         blas ;;
     mini)
         T3=${T3:-90} large "--single-products -"
-        timeout "${T7:-90}" python3 scripts/bench_gpu.py $B --dtypes float64 --products blas gemm \
-            --blas float64:cublas float32:cublas --gemm 64x64x32:128:float32 --steps 10 \
-            --json "$OUT/blas.json" 2>&1 | tee "$OUT/blas.log"
-        timeout "${T9:-50}" python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_blas.py 2>&1 | tee "$OUT/blas_tests.log" ;;
+        blas_batch "float64:cublas float32:cublas"
+        T9=${T9:-50} blas_tests ;;
     last)
         T1=${T1:-110} batch_products 5 "64x64x32:128:float32"
         T2=${T2:-60} breakdown ;;
