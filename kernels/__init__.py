@@ -1,12 +1,13 @@
-"""Warp kernels of warpsoft, one factory module per concept (fem, cable, cg, guess, precond,
-controller); each factory makes its kernels for a scalar type and shape options.
+"""Warp kernels of warpsoft (installed as `warpsoft.kernels`), one factory module per concept:
+corotated elasticity and the step's assembly (`corotated`), cable forces (`cable_forces`), the
+fused CG (`conjugate_gradient`), the projected initial guess (`guess_projection`), the
+preconditioners' products (`preconditioner_products`) and the feedback law (`feedback_law`). Each
+factory makes its kernels for a scalar type and shape options.
 
-Every kernel here is declared with `kernel` below: a Warp module of its own, so that a new variant
+Every kernel is declared with `kernel` below: a Warp module of its own, so that a new variant
 (scalar type, tile shape, matrix product) compiles alone instead of rehashing the module of its
-whole file, and no backward (adjoint) pass, since warpsoft differentiates nothing through Warp. The
-adjoint multiplied the compile time: the corotated force kernel (float64) took 54 s to compile for
-CUDA sm_90 with it and 10 s without (scripts/precompile_cuda.py's table, 2026-12-17, a 2-core CPU;
-BENCHMARKS.md).
+whole file, and no backward (adjoint) pass, since warpsoft differentiates nothing through Warp
+(the adjoint pass multiplied the compile time several times).
 """
 import warp as wp
 

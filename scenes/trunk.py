@@ -29,10 +29,12 @@ from pathlib import Path
 import numpy as np
 
 import warpsoft as ws
-from warpsoft import metrics, plots
-from warpsoft import usd as wsusd
-from warpsoft.controller import design_controller, lqr_gain
-from warpsoft.feedback import StateFeedback
+from warpsoft.io import metrics
+from warpsoft.io import plots
+from warpsoft.io import usd as wsusd
+from warpsoft.robots import read_sofa_cables
+from warpsoft.control.design import design_controller, lqr_gain
+from warpsoft.control.feedback import StateFeedback
 
 RUNS = ("open_loop", "energy", "extended", "extended_lqr", "lqr")
 QUICK_RESOLUTION = (2, 12)  # (n_radial, n_axial) of the --quick trunk
@@ -66,7 +68,9 @@ def parser():
 
 
 def build_robot(args) -> ws.SoftRobot:
-    """The trunk: generated (default) or loaded from --mesh; SoftRobots' material and solver facts."""
+    """The trunk (warpsoft.robots.trunk_robot: SoftRobots' material, damping, base and cables, lumped
+    mass) on the generated mesh (default) or on --mesh with --cables."""
+    cables = None
     if args.mesh:
         scale = args.scale
         mesh = ws.TetMesh.load(args.mesh, scale=1.0 if scale is None else scale)
@@ -76,21 +80,11 @@ def build_robot(args) -> ws.SoftRobot:
             if scale != 1.0:
                 print(f"# {args.mesh}: extent {extent:.4g} units, taken as millimetres (pass --scale to override)")
                 mesh = ws.TetMesh.load(args.mesh, scale=scale)
+        if args.cables:
+            cables = read_sofa_cables(args.cables, scale=scale)
     else:
-        scale = 1.0
-        mesh = ws.meshes.trunk(resolution=QUICK_RESOLUTION) if args.quick else ws.meshes.trunk(preset=args.preset)
-    robot = ws.SoftRobot(mesh, ws.Material(young=450e3, poisson=0.45, density=1080.0),
-                         rayleigh_mass=0.1, rayleigh_stiffness=0.1, gravity=(0.0, -9.81, 0.0))
-    robot.fix_box(lo=(-0.02, -0.02, 0.0), hi=(0.02, 0.02, 0.02))
-    if args.cables:
-        for name, c in json.loads(Path(args.cables).read_text()).items():
-            pts = np.asarray(c["all_points"], dtype=float)[c.get("indices_used", slice(None))] * scale
-            robot.add_cable(pts, name=name)
-    else:
-        lo, hi = mesh.bounds()
-        for name, pts in ws.meshes.trunk_cables(length=float(hi[2] - lo[2]), check=False):
-            robot.add_cable(pts, name=name)
-    return robot
+        mesh = ws.mesh.trunk(resolution=QUICK_RESOLUTION) if args.quick else ws.mesh.trunk(preset=args.preset)
+    return ws.trunk_robot(mesh, cables=cables)
 
 
 def _x_history(tr, lin):
@@ -126,7 +120,7 @@ def run_experiment(args, log=print):
     t = time.perf_counter()
     amp = args.snapshot_amplitude
     if args.quick:
-        from warpsoft.snapshots import chirp, step_release
+        from warpsoft.reduction.snapshots import chirp, step_release
         exc = [step_release(args.release_cable, m, amp, 0.5, 0.5), chirp(m, amp, duration=1.0)]
     else:
         exc = None
@@ -219,7 +213,7 @@ def run_experiment(args, log=print):
     summary = dict(
         runs=results,
         model=dict(nodes=robot.num_nodes, tets=robot.mesh.num_tets, cables=m, n=lin.n, states=2 * lin.n,
-                   r_v=args.r_v, r_d=args.r_d, mesh=args.mesh or f"ws.meshes.trunk(preset={args.preset!r})",
+                   r_v=args.r_v, r_d=args.r_d, mesh=args.mesh or f"ws.mesh.trunk(preset={args.preset!r})",
                    dt=args.dt, duration=args.duration, device=args.device, u0=u0.tolist(),
                    release=dict(cable=robot.cables[args.release_cable].name, tension=args.release_tension)),
         lmi=dict(eps=eps, open_loop_decay=ol_rate, unknowns=int(m * (args.r_v + args.r_d)),

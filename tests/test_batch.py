@@ -4,22 +4,10 @@ import numpy as np
 import pytest
 
 import warpsoft as ws
-from warpsoft.batch import batch
+from warpsoft.sim.batch import batch
+from warpsoft.solvers import make
 
-
-def beam(young, cells, length=0.05):
-    mesh = ws.meshes.beam(size=(length, 0.01, 0.01), cells=cells)
-    robot = ws.SoftRobot(mesh, ws.Material(young, 0.3, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
-                         gravity=(0.0, -9.81, 0.0))
-    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
-    robot.add_cable([[-0.01, 0.008, 0.005], [0.3 * length, 0.008, 0.005], [length, 0.008, 0.005]],
-                    pull_point=True, name="top")
-    return robot
-
-
-def robots():
-    # the same mesh with another material, and a different mesh
-    return [beam(2e5, (8, 2, 2)), beam(5e5, (8, 2, 2)), beam(3e5, (6, 1, 2), length=0.04)]
+from _systems import batch_beam as beam, batch_robots as robots
 
 
 @pytest.mark.parametrize("solver, tol", [("scipy-direct", None), ("scipy-lagged-lu", 1e-12), ("warp-cg", 1e-12)])
@@ -30,11 +18,11 @@ def test_batched_robots_match_their_runs_alone(device, solver, tol):
     tensions = [[0.2], [0.1], [0.3]]
     alone = []
     for r, u in zip(rs, tensions):
-        sim = ws.Simulator(r, dt=0.01, device=device, linear_solver=solver, tol=tol)
+        sim = ws.Simulator(r, dt=0.01, device=device, linear_solver=make(solver, tol=tol))
         alone.append(sim.run(0.3, tensions=u))
     joined, layout = batch(robots())
     assert layout.size == 3 and joined.num_cables == 3
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=solver, tol=tol)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=make(solver, tol=tol))
     tr = sim.run(0.3, tensions=layout.join(tensions))
     parts = layout.split(tr, rs)
     for k, (a, b) in enumerate(zip(alone, parts)):
@@ -46,7 +34,7 @@ def test_batched_robots_match_their_runs_alone(device, solver, tol):
 
 def test_batch_rejects_mixed_step_parameters():
     a = beam(2e5, (4, 1, 1))
-    mesh = ws.meshes.beam(size=(0.05, 0.01, 0.01), cells=(4, 1, 1))
+    mesh = ws.mesh.beam(size=(0.05, 0.01, 0.01), cells=(4, 1, 1))
     b = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0), rayleigh_mass=0.9)
     with pytest.raises(ws.ModelError, match="Rayleigh"):
         batch([a, b])
@@ -58,7 +46,7 @@ def test_batch_pattern_tiled_from_one_robot_equals_the_whole_mesh_pattern():
     """The block pattern of B copies of one mesh, tiled from the first robot's, is the pattern
     built from the joined mesh directly (offsets, columns, rows and every element's block
     positions); a batch of two meshes takes the whole-mesh path."""
-    from warpsoft.model import batch_block_pattern, block_pattern
+    from warpsoft.sim.model import batch_block_pattern, block_pattern
 
     same = [beam(E, (8, 2, 2)) for E in (2e5, 3e5, 4e5)]
     for group in (same, robots()):  # robots(): two meshes, the whole-mesh path

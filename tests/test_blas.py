@@ -1,4 +1,4 @@
-"""warpsoft.blas: the library GEMM on Warp arrays, against numpy's product of copies of the same
+"""warpsoft.solvers.experimental.blas: the library GEMM on Warp arrays, against numpy's product of copies of the same
 data; on CUDA also inside a captured graph, replayed after its inputs change; the column-major
 arguments handed to cuBLAS, against a numpy model of cuBLAS's GEMM (its documented semantics,
 independent of the code under test)."""
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpsoft.blas import RowsTimesMatrix, colmajor_gemm_args
+from warpsoft.solvers.experimental.blas import RowsTimesMatrix, colmajor_gemm_args
 from warpsoft.errors import ModelError
 
 
@@ -109,7 +109,7 @@ def test_colmajor_arguments_compute_the_row_major_product(rows, inner, cols):
 
 
 def test_a_libcublas_path_that_does_not_load_is_named(monkeypatch, tmp_path):
-    from warpsoft.blas import load_libcublas
+    from warpsoft.solvers.experimental.blas import load_libcublas
 
     monkeypatch.setenv("WARPSOFT_LIBCUBLAS", str(tmp_path / "libcublas.so.99"))
     with pytest.raises(ModelError, match=r"WARPSOFT_LIBCUBLAS=.*libcublas\.so\.99 does not load"):
@@ -117,7 +117,7 @@ def test_a_libcublas_path_that_does_not_load_is_named(monkeypatch, tmp_path):
 
 
 def test_a_backend_library_that_does_not_import_says_how_to_install_it():
-    from warpsoft.blas import _import
+    from warpsoft.solvers.experimental.blas import _import
 
     with pytest.raises(ModelError, match="needs no_such_blas_module, which does not import here.*: pip install it"):
         _import("no_such_blas_module", "pip install it")

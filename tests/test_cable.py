@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 
 import warpsoft as ws
-from warpsoft import fem
+from warpsoft.sim import forces as fem
 
 L, H = 0.05, 0.01
 
 
 def beam(pull_point=True):
-    mesh = ws.meshes.beam(size=(L, H, H), cells=(10, 2, 2))
+    mesh = ws.mesh.beam(size=(L, H, H), cells=(10, 2, 2))
     robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0), gravity=(0.0, 0.0, 0.0))
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
     pts = np.c_[np.linspace(0.2 * L, L, 9), np.full(9, 0.8 * H), np.full(9, 0.5 * H)]
@@ -81,7 +81,7 @@ def test_cable_bends_the_beam_towards_its_side():
 
 
 def test_outside_points_are_mapped_and_reported():
-    mesh = ws.meshes.beam(size=(L, H, H), cells=(10, 2, 2))
+    mesh = ws.mesh.beam(size=(L, H, H), cells=(10, 2, 2))
     robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0))
     c = robot.add_cable([[0.01, H + 2e-4, 0.005], [0.03, 0.005, 0.005]], name="graze")
     assert c == 0

@@ -7,7 +7,7 @@ L, H, E, NU, RHO, G = 0.1, 0.01, 1e6, 0.3, 1000.0, 0.0981
 
 
 def tip_deflection(nz):
-    mesh = ws.meshes.beam(size=(L, H, H), cells=(10 * nz, nz, nz))
+    mesh = ws.mesh.beam(size=(L, H, H), cells=(10 * nz, nz, nz))
     robot = ws.SoftRobot(mesh, ws.Material(E, NU, RHO), gravity=(0.0, -G, 0.0))
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
     eq = robot.equilibrium()

@@ -3,15 +3,16 @@ import numpy as np
 import pytest
 
 import warpsoft as ws
-from warpsoft import fem
+from warpsoft.sim import forces as fem
+from warpsoft.solvers import make
 
-from conftest import exact
+from _systems import exact
 
 L, H = 0.05, 0.01
 
 
 def beam_robot(alpha=0.0, beta=0.0, gravity=(0.0, -9.81, 0.0), **kw):
-    mesh = ws.meshes.beam(size=(L, H, H), cells=(10, 2, 2))
+    mesh = ws.mesh.beam(size=(L, H, H), cells=(10, 2, 2))
     robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0), rayleigh_mass=alpha, rayleigh_stiffness=beta,
                          gravity=gravity, **kw)
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
@@ -98,7 +99,7 @@ def test_float32_trajectory_matches_float64(device):
 def test_linear_solvers_agree(solver):
     robot = beam_robot(alpha=1.0, beta=0.01)
     ref = ws.Simulator(robot, dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=[0.2]).positions[-1]
-    sim = ws.Simulator(robot, dt=0.01, linear_solver=solver, tol=1e-12)
+    sim = ws.Simulator(robot, dt=0.01, linear_solver=make(solver, tol=1e-12))
     tr = sim.run(0.1, tensions=[0.2])
     d = ref - robot.mesh.nodes
     assert np.linalg.norm(tr.positions[-1] - ref) < 1e-8 * np.linalg.norm(d)

@@ -3,23 +3,9 @@ import numpy as np
 import pytest
 
 import warpsoft as ws
-from warpsoft.feedback import StateFeedback
+from warpsoft.control.feedback import StateFeedback
 
-L, H = 0.05, 0.01
-
-
-def robot_and_basis():
-    mesh = ws.meshes.beam(size=(L, H, H), cells=(8, 2, 2))
-    robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.35, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
-                         gravity=(0.0, -9.81, 0.0))
-    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
-    robot.add_cable([[-0.01, 0.8 * H, 0.5 * H], [0.3 * L, 0.8 * H, 0.5 * H], [L, 0.8 * H, 0.5 * H]],
-                    pull_point=True, name="top")
-    robot.add_cable([[-0.01, 0.2 * H, 0.5 * H], [0.3 * L, 0.2 * H, 0.5 * H], [L, 0.2 * H, 0.5 * H]],
-                    pull_point=True, name="bottom")
-    lin = robot.linearize([0.1, 0.1])
-    Wb, _ = np.linalg.qr(lin.H.toarray().T)  # a basis of the cables' force directions (n x m)
-    return robot, lin, Wb
+from _systems import collocated_damping, robot_and_basis
 
 
 def test_kernel_tensions_match_numpy(device, rng):
@@ -44,12 +30,6 @@ def test_kernel_tensions_match_numpy(device, rng):
         xi = np.r_[Wv.T @ v.ravel()[lin.free_dofs], Wd.T @ (q.ravel() - lin.q0)[lin.free_dofs]]
         np.testing.assert_allclose(ref, np.clip(lin.u0 + Lg @ xi, -0.5, 0.6), atol=1e-12)
         np.testing.assert_allclose(out.numpy(), ref, atol=1e-10)
-
-
-def collocated_damping(lin, Wb, c):
-    """u = u0 - c H v (projected on span H^T): dissipates energy for any c > 0."""
-    Lv = -c * lin.H.toarray() @ Wb
-    return np.c_[Lv, np.zeros((lin.m, Wb.shape[1]))]
 
 
 def test_implicit_feedback_solves_the_coupled_step_exactly():

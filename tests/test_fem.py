@@ -6,11 +6,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import warpsoft as ws
-from warpsoft import fem
+from warpsoft.sim import forces as fem
 
 
 def small_robot(device="cpu", cells=(2, 1, 1), poisson=0.3, dtype="float64"):
-    mesh = ws.meshes.beam(size=(0.02, 0.01, 0.01), cells=cells)
+    mesh = ws.mesh.beam(size=(0.02, 0.01, 0.01), cells=cells)
     robot = ws.SoftRobot(mesh, ws.Material(young=1e5, poisson=poisson, density=1000.0))
     return robot, robot.model(device, dtype)
 
@@ -166,7 +166,7 @@ def test_float32_matches_float64(device, rng):
 
 
 def test_mass_kinds_conserve_total_mass(device):
-    mesh = ws.meshes.beam(size=(0.02, 0.01, 0.01), cells=(2, 1, 1))
+    mesh = ws.mesh.beam(size=(0.02, 0.01, 0.01), cells=(2, 1, 1))
     rho = 1200.0
     total = rho * 0.02 * 0.01 * 0.01
     for kind, extra in (("lumped", {}), ("consistent", {}), ("uniform", dict(total_mass=total))):

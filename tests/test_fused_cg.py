@@ -1,4 +1,4 @@
-"""The fused CG (warpsoft.fused_cg, Chronopoulos-Gear recurrences in three launches per iteration).
+"""The fused CG (warpsoft.solvers.fused_cg, Chronopoulos-Gear recurrences in three launches per iteration).
 
 Independent truths: a textbook preconditioned CG (Hestenes-Stiefel recurrences, two reductions per
 iteration) in numpy on the same matrix and the same preconditioner, written out densely (in exact
@@ -9,10 +9,19 @@ import pytest
 import warp as wp
 
 import warpsoft as ws
-from warpsoft.batch import batch
-from warpsoft.fused_cg import FusedCG
+from warpsoft.sim.batch import batch
+from warpsoft.solvers import FusedCG as FusedCGOptions
+from warpsoft.solvers import RotatedRestInverse, make
+from warpsoft.solvers.experimental import FusedCGUpper, RotatedTwoLevel
+from warpsoft.solvers.fused_cg import FusedCGLoop as FusedCG
+from warpsoft.solvers.preconditioners import as_preconditioner, rest_matrix
 
-from test_preconditioner import beam
+
+def fused(matvec="rows", **options):
+    """The FusedCG options with `matvec` (the experimental FusedCGUpper for "upper")."""
+    return FusedCGUpper(**options) if matvec == "upper" else FusedCGOptions(matvec=matvec, **options)
+
+from _systems import beam
 
 
 def textbook_pcg(A, b, M, x0, tol, max_iterations=10000):
@@ -40,9 +49,9 @@ def bent_solver(device, preconditioner, product="gemv", matvec="rows"):
     cable (element rotations far from the rest shape's)."""
     robot = beam()
     eq = robot.equilibrium([0.3])
-    sim = ws.Simulator(robot, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10,
-                       preconditioner=preconditioner, preconditioner_product=product,
-                       preconditioner_storage="float64", cg_matvec=matvec)
+    pre = {"rotated-rest-inverse": lambda: RotatedRestInverse(product=product, storage="float64"),
+           "rotated-two-level": RotatedTwoLevel}.get(preconditioner, lambda: as_preconditioner(preconditioner))()
+    sim = ws.Simulator(robot, dt=0.01, device=device, linear_solver=fused(matvec, tol=1e-10, preconditioner=pre))
     s, m = sim.solver, sim.model
     s.prepare(sim.dt)
     q = wp.array(eq.positions.astype(m.np_dtype), dtype=m.vec3, device=m.device)
@@ -79,7 +88,7 @@ def dense_preconditioner(solver):
     ("block-jacobi", "gemv", "upper"), ("rotated-rest-inverse", "gemm", "upper"), ("rotated-two-level", "-", "upper")])
 def test_fused_cg_follows_textbook_pcg(device, preconditioner, product, matvec):
     s, m = bent_solver(device, preconditioner, product, matvec)
-    A = s._scipy_matrix().tocsr()
+    A = s.step_matrix().tocsr()
     b = s.rhs.numpy().ravel().astype(np.float64)
     x0 = np.random.default_rng(3).normal(scale=1e-4, size=b.size)
     x0[np.repeat(m.fixed.numpy() != 0, 3)] = 0.0
@@ -97,9 +106,7 @@ def test_fused_cg_follows_textbook_pcg(device, preconditioner, product, matvec):
 def test_two_level_coarse_space_is_the_softest_modes_of_the_rest_matrix():
     """V, Lambda of the two-level preconditioner: eigenpairs of A_0 (residual), and the k smallest
     eigenvalues of A_0 (a dense eigensolver as the independent truth)."""
-    from warpsoft.preconditioner import RotatedTwoLevel, rest_matrix
-
-    sim = ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg", preconditioner="rotated-two-level", coarse_modes=12)
+    sim = ws.Simulator(beam(), dt=0.01, linear_solver=FusedCGOptions(preconditioner=RotatedTwoLevel(coarse_modes=12)))
     sim.solver.prepare(sim.dt)
     P = sim.solver.preconditioner
     assert isinstance(P, RotatedTwoLevel) and P.V.shape == (3 * beam().num_nodes, 12)
@@ -108,7 +115,7 @@ def test_two_level_coarse_space_is_the_softest_modes_of_the_rest_matrix():
     assert np.linalg.norm(A0 @ V - V * P.eigenvalues) <= 1e-8 * np.linalg.norm(A0)
     np.testing.assert_allclose(np.sort(P.eigenvalues), np.linalg.eigvalsh(A0)[:12], rtol=1e-8)
     with pytest.raises(ws.ModelError, match="coarse_modes"):
-        RotatedTwoLevel(sim.solver, sim.dt, coarse_modes=0)
+        RotatedTwoLevel(coarse_modes=0).build(sim.solver, sim.dt)
 
 
 def test_fused_cg_stops_each_robot_on_its_own_test_and_caps_iterations(device):
@@ -116,7 +123,7 @@ def test_fused_cg_stops_each_robot_on_its_own_test_and_caps_iterations(device):
     iterate; with max_iterations the solve stops there and counts the robots left."""
     youngs = [2e5, 3e5, 6e5]
     joined, layout = batch([beam(E) for E in youngs])
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=FusedCGOptions(tol=1e-10))
     s, m = sim.solver, sim.model
     s.prepare(sim.dt)
     s.assemble(sim.state.q, sim.state.v, sim.state.q, sim.control.tensions, sim.dt, first=True)
@@ -128,7 +135,7 @@ def test_fused_cg_stops_each_robot_on_its_own_test_and_caps_iterations(device):
     assert unconverged == 0 and its > 3
     got = x.numpy()
     assert np.all(got[layout.nodes(1)] == 0.0)
-    A = s._scipy_matrix().tocsr()
+    A = s.step_matrix().tocsr()
     for k in (0, 2):
         nodes = layout.nodes(k)
         idx = np.arange(3 * nodes.start, 3 * nodes.stop)
@@ -151,7 +158,7 @@ def test_mixed_batch_with_fused_cg_matches_runs_alone(device, matvec):
     alone = [ws.Simulator(r, dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
              for r, u in zip(robots, tensions)]
     joined, layout = batch(robots)
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-12, cg_matvec=matvec)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=fused(matvec, tol=1e-12))
     tr = sim.run(0.1, tensions=layout.join(tensions))
     assert sim.solver.preconditioner.name == "block-jacobi"
     for a, part in zip(alone, layout.split(tr, robots)):
@@ -163,11 +170,9 @@ def test_mixed_batch_with_fused_cg_matches_runs_alone(device, matvec):
 def test_two_level_coarse_product_matches_numpy(device, gemm_min_robots):
     """The coarse term V Lambda^{-1} V^T x of each robot of a batch, by the tile gemm (1) or the
     per-mode reductions (16), against numpy."""
-    from warpsoft.preconditioner import RotatedTwoLevel
-
     joined, _ = batch([beam() for _ in range(3)])
     sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg")
-    P = RotatedTwoLevel(sim.solver, sim.dt, coarse_modes=20, gemm_min_robots=gemm_min_robots)
+    P = RotatedTwoLevel(coarse_modes=20, gemm_min_robots=gemm_min_robots).build(sim.solver, sim.dt)
     assert P.restrict_by_rows is (gemm_min_robots > 3)
     X = np.random.default_rng(5).normal(size=(3, 3 * beam().num_nodes))
     P.gemm_in.assign(X.reshape(-1, 3))
@@ -185,8 +190,8 @@ def test_two_level_batch_matches_runs_alone(device, solver):
     alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
              for E, u in zip(youngs, tensions)]
     joined, layout = batch([beam(E) for E in youngs])
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=solver, tol=1e-12,
-                       preconditioner="rotated-two-level", coarse_modes=16)
+    sim = ws.Simulator(joined, dt=0.01, device=device,
+                       linear_solver=make(solver, tol=1e-12, preconditioner=RotatedTwoLevel(coarse_modes=16)))
     tr = sim.run(0.1, tensions=layout.join(tensions))
     assert sim.solver.preconditioner.num_robots == 3
     for a, part in zip(alone, layout.split(tr, [beam(E) for E in youngs])):
@@ -195,11 +200,11 @@ def test_two_level_batch_matches_runs_alone(device, solver):
 
 
 def test_configure_solver_keeps_the_state_and_rebuilds_the_solver():
-    sim = ws.Simulator(beam(), dt=0.01, linear_solver="warp-cg", tol=1e-11)
+    sim = ws.Simulator(beam(), dt=0.01, linear_solver=make("warp-cg", tol=1e-11))
     sim.run(0.03, tensions=[0.05])
     q = sim.positions()
     old = sim.solver
-    sim.configure_solver(linear_solver="fused-cg", preconditioner="block-jacobi")
+    sim.configure_solver(linear_solver=FusedCGOptions(preconditioner="block-jacobi", tol=1e-11))
     assert sim.solver is not old and sim.solver.linear_solver == "fused-cg" and sim.solver.tol == 1e-11
     np.testing.assert_array_equal(sim.positions(), q)
     sim.step([0.05])
@@ -210,7 +215,7 @@ def test_unrolled_loop_gives_the_same_solve(device):
     """Several iterations per test of the loop condition: the iterations past convergence change
     nothing and are not counted, whichever robot converges first; the cap is kept exactly."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 6e5)])
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=FusedCGOptions(tol=1e-10))
     s, m = sim.solver, sim.model
     s.prepare(sim.dt)
     sim.control.tensions.assign(np.array([0.1, 0.0, 0.2], dtype=m.np_dtype))

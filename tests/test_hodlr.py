@@ -1,14 +1,15 @@
-"""The HODLR form of a symmetric matrix (warpsoft.hodlr) against matrices whose off-diagonal
+"""The HODLR form of a symmetric matrix (warpsoft.solvers.experimental.hodlr) against matrices whose off-diagonal
 ranks are known, and its stacked layout against the plain product."""
 import numpy as np
 import pytest
 
 import warpsoft as ws
-from warpsoft.batch import batch
+from warpsoft.sim.batch import batch
 from warpsoft.errors import ModelError
-from warpsoft.hodlr import hodlr, truncated_svd
+from warpsoft.solvers import FusedCG, RotatedRestInverse
+from warpsoft.solvers.experimental.hodlr import HODLRRestInverse, hodlr, truncated_svd
 
-from test_preconditioner import beam
+from _systems import beam
 
 
 def inverse_laplacian(n):
@@ -95,10 +96,11 @@ def test_fused_cg_with_the_hodlr_product_converges_like_the_dense_one(device):
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5)])
     u = layout.join([[0.2], [0.1], [0.3]])
     runs = {}
-    for product, opts in (("gemm", {}), ("hodlr", dict(hodlr_levels=3, hodlr_tol=1e-10))):
-        sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-9, initial_guess="zero",
-                           preconditioner_product=product, preconditioner_storage="float64",
-                           preconditioner_options=dict(tile=(8, 8, 8), block_dim=32, **opts))
+    for product, pre in (("gemm", RotatedRestInverse(product="gemm", storage="float64", tile=(8, 8, 8), block_dim=32)),
+                         ("hodlr", HODLRRestInverse(levels=3, tol=1e-10, storage="float64", tile=(8, 8, 8),
+                                                    block_dim=32))):
+        sim = ws.Simulator(joined, dt=0.01, device=device,
+                           linear_solver=FusedCG(tol=1e-9, guess="zero", preconditioner=pre))
         runs[product] = (sim.run(0.1, tensions=u).positions, sim.solver.total_iterations)
         assert sim.solver.preconditioner.product == product
     (q_g, it_g), (q_h, it_h) = runs["gemm"], runs["hodlr"]
@@ -112,7 +114,7 @@ def test_axis_order_sorts_points_along_their_principal_axis():
     t = rng.permutation(200) / 200.0
     direction = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
     X = t[:, None] * direction * 0.3 + 1e-5 * rng.standard_normal((200, 3))  # a thin rod, shuffled
-    from warpsoft.hodlr import axis_order
+    from warpsoft.solvers.experimental.hodlr import axis_order
 
     s = t[axis_order(X)]
     assert np.all(np.diff(s) > 0) or np.all(np.diff(s) < 0)
@@ -122,14 +124,12 @@ def test_hodlr_product_uses_the_axis_order_where_the_numbering_is_worse(device):
     """For the beam the axis order gives the cheaper form, so the preconditioner builds it there;
     its matrix, back in the mesh's numbering, is the rest inverse to the truncation's accuracy
     (and test_preconditioner checks the permuted product against it)."""
-    from warpsoft.preconditioner import RotatedRestInverse
-
     joined, _ = batch([beam(E) for E in (2e5, 3e5)])
     sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg")
-    P = RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="hodlr", tile=(8, 2, 4))
+    P = HODLRRestInverse(storage="float64", tile=(8, 2, 4)).build(sim.solver, sim.dt)
     assert P.hodlr_order is not None
-    exact = RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm").dense()
+    exact = RotatedRestInverse(storage="float64", product="gemm").build(sim.solver, sim.dt).dense()
     Q = P.dense()  # in the mesh's numbering again
     assert np.linalg.norm(Q - exact, 2) <= 10 * P.hodlr_tol * np.linalg.norm(exact, 2)
-    with pytest.raises(ModelError, match="hodlr_max_k_tiles must be"):
-        RotatedRestInverse(sim.solver, sim.dt, product="hodlr", tile=(8, 2, 4), hodlr_max_k_tiles=-1)
+    with pytest.raises(ModelError, match="max_k_tiles must be"):
+        HODLRRestInverse(tile=(8, 2, 4), max_k_tiles=-1)

@@ -1,5 +1,5 @@
-"""The iterative solves' initial guess (ImplicitEuler initial_guess, kernels/fem.py extrapolate_guess,
-warpsoft.guess / kernels/guess.py for "projection").
+"""The iterative solves' initial guess (ImplicitEuler initial_guess, kernels/corotated.py extrapolate_guess,
+warpsoft.solvers.initial_guess / kernels/guess_projection.py for "projection").
 
 Independent truths: polynomial extrapolation is exact on polynomials of its degree; the
 projection reproduces any combination of the solutions it keeps and equals the Galerkin
@@ -13,9 +13,10 @@ import pytest
 import warp as wp
 
 import warpsoft as ws
-from warpsoft.integrator import INITIAL_GUESSES
+from warpsoft.solvers import FusedCG, ProjectionGuess, ScipyCG
+from warpsoft.solvers.initial_guess import INITIAL_GUESSES
 
-from test_preconditioner import beam
+from _systems import beam
 
 
 @pytest.mark.parametrize("guess", ["zero", "previous", "linear", "quadratic"])
@@ -24,7 +25,7 @@ def test_extrapolation_is_exact_on_polynomials_of_its_degree_and_uses_only_the_h
     of the k-th step since reset_history (s_0: the one left from before it): the guess for step
     k + 1 from s_k, s_{k-1}, s_{k-2} is s_{k+1}; with fewer than three solutions since the reset
     it takes the lower degrees (s_k alone, then the line)."""
-    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="fused-cg", initial_guess=guess)
+    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=FusedCG(guess=guess))
     s, m = sim.solver, sim.model
     order = INITIAL_GUESSES[guess]
     rng = np.random.default_rng(7)
@@ -53,7 +54,7 @@ def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations
     tolerance's scale, and the extrapolations need at most the iterations from zero."""
     runs, its = {}, {}
     for guess in ("zero", "previous", "linear", "quadratic"):
-        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver="fused-cg", tol=1e-8, initial_guess=guess)
+        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=FusedCG(tol=1e-8, guess=guess))
         tr = sim.run(0.3, tensions=lambda t, state: [min(t, 0.2)])
         runs[guess], its[guess] = tr.positions, sim.solver.total_iterations
     d = np.abs(runs["zero"][-1] - runs["zero"][0]).max()
@@ -61,18 +62,18 @@ def test_guesses_reach_the_same_solution_and_better_ones_need_no_more_iterations
         assert np.abs(runs[guess] - runs["zero"]).max() <= 1e-6 * d, guess
     assert its["quadratic"] <= its["linear"] < its["zero"] and its["previous"] <= its["zero"], its
     with pytest.raises(ws.ModelError, match="initial_guess must be 'auto', 'projection' or one of"):
-        ws.Simulator(beam(), dt=0.01, initial_guess="cubic")
-    assert ws.Simulator(beam(), dt=0.01).solver.initial_guess == "projection"
-    assert ws.Simulator(beam(), dt=0.01, dtype="float32").solver.initial_guess == "linear"
+        ws.Simulator(beam(), dt=0.01, linear_solver=ScipyCG(guess="cubic"))
+    assert ws.Simulator(beam(), dt=0.01, linear_solver="scipy-cg").solver.initial_guess == "projection"
+    assert ws.Simulator(beam(), dt=0.01, dtype="float32", linear_solver="scipy-cg").solver.initial_guess == "linear"
 
 
 def _assembled(device, dtype="float64", robots=1, history=4):
     """A simulator of `robots` beams after a few bent steps (its step matrix assembled there)."""
-    from warpsoft.batch import batch
+    from warpsoft.sim.batch import batch
 
     robot = beam() if robots == 1 else batch([beam(E) for E in np.linspace(2e5, 6e5, robots)])[0]
-    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver="fused-cg",
-                       initial_guess="projection", guess_history=history)
+    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, 
+                       linear_solver=FusedCG(guess=ProjectionGuess(history)))
     sim.run(0.03, tensions=[0.2] * robot.num_cables)
     return sim
 
@@ -94,7 +95,7 @@ def test_projection_reproduces_combinations_of_its_solutions_and_matches_numpy_g
     the most guess_history allows."""
     sim = _assembled(device, history=k)
     s, m = sim.solver, sim.model
-    A = s._scipy_matrix().toarray()
+    A = s.step_matrix().toarray()
     n = m.num_nodes
     rng = np.random.default_rng(11)
     # the last k solutions made from k random backward differences d_i (newest first: x_{-j} =
@@ -113,11 +114,11 @@ def test_projection_reproduces_combinations_of_its_solutions_and_matches_numpy_g
     S = np.array(D).T / np.linalg.norm(D, axis=1)
     for b in (A @ (S @ rng.uniform(-2.0, 2.0, k)), rng.standard_normal(3 * n)):
         s.rhs.assign(b.reshape(n, 3).astype(m.np_dtype))
-        s.guess.project(m.A, s.rhs, s.dv)
+        s.guess.project(s.A, s.rhs, s.dv)
         ref = S @ np.linalg.solve(S.T @ A @ S, S.T @ b)
         np.testing.assert_allclose(s.dv.numpy().ravel(), ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
     s.reset_history()
-    s.guess.project(m.A, s.rhs, s.dv)
+    s.guess.project(s.A, s.rhs, s.dv)
     assert not np.any(s.dv.numpy())
 
 
@@ -126,13 +127,13 @@ def test_projection_drops_dependent_solutions(device):
     guess is the projection on the two distinct ones (no NaN)."""
     sim = _assembled(device)
     s, m = sim.solver, sim.model
-    A = s._scipy_matrix().toarray()
+    A = s.step_matrix().toarray()
     rng = np.random.default_rng(12)
     x1, x2 = (rng.standard_normal((m.num_nodes, 3)) for _ in range(2))
     _record(sim, [x1, x1, x2])
     b = rng.standard_normal(3 * m.num_nodes)
     s.rhs.assign(b.reshape(-1, 3))
-    s.guess.project(m.A, s.rhs, s.dv)
+    s.guess.project(s.A, s.rhs, s.dv)
     S = np.array([x1.ravel(), x2.ravel()]).T
     ref = S @ np.linalg.solve(S.T @ A @ S, S.T @ b)
     np.testing.assert_allclose(s.dv.numpy().ravel(), ref, rtol=1e-8, atol=1e-8 * np.abs(ref).max())
@@ -143,14 +144,14 @@ def test_projection_is_per_robot_in_a_batch(device):
     solution of its own block, from its own solutions."""
     sim = _assembled(device, robots=3)
     s, m = sim.solver, sim.model
-    A = s._scipy_matrix().toarray()
+    A = s.step_matrix().toarray()
     offs = np.asarray(m.batch_dof_offsets)
     rng = np.random.default_rng(13)
     xs = [rng.standard_normal((m.num_nodes, 3)) for _ in range(3)]
     _record(sim, xs)
     b = rng.standard_normal(3 * m.num_nodes)
     s.rhs.assign(b.reshape(-1, 3))
-    s.guess.project(m.A, s.rhs, s.dv)
+    s.guess.project(s.A, s.rhs, s.dv)
     got = s.dv.numpy().ravel()
     for k in range(3):
         sl = slice(offs[k], offs[k + 1])
@@ -168,12 +169,12 @@ def test_projection_reaches_the_same_solution_in_fewer_iterations(device, dtype)
     runs, its = {}, {}
     poly = "quadratic" if dtype == "float64" else "linear"
     for guess in (poly, "projection"):
-        sim = ws.Simulator(beam(), dt=0.01, device=device, dtype=dtype, linear_solver="fused-cg", tol=tol,
-                           initial_guess=guess)
+        sim = ws.Simulator(beam(), dt=0.01, device=device, dtype=dtype, 
+                           linear_solver=FusedCG(tol=tol, guess=guess))
         tr = sim.run(0.3, tensions=lambda t, state: [min(t, 0.2)])
         runs[guess], its[guess] = tr.positions, sim.solver.total_iterations
     d = np.abs(runs[poly][-1] - runs[poly][0]).max()
     assert np.abs(runs["projection"] - runs[poly]).max() <= (1e-6 if dtype == "float64" else 1e-3) * d
     assert its["projection"] < its[poly], its
     with pytest.raises(ws.ModelError, match="guess_history must be between 1 and 16"):
-        ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg", initial_guess="projection", guess_history=0)
+        ws.Simulator(beam(), dt=0.01, linear_solver=FusedCG(guess=ProjectionGuess(0)))

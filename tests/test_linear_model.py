@@ -1,18 +1,18 @@
-"""Tests of warpsoft.linear_model.LinearModel on synthetic mass-spring systems (eq. 7-12)."""
+"""Tests of warpsoft.linear.linear_model.LinearModel on synthetic mass-spring systems (eq. 7-12)."""
 import numpy as np
 import pytest
 import scipy.io
 import scipy.sparse as sp
 
 from warpsoft.errors import ModelError
-from warpsoft.linear_model import LinearModel, position_output_matrix
+from warpsoft.linear.linear_model import LinearModel, position_output_matrix
 
 
 pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 
 # ----------------------------------------------------------------------------- synthetic model
-from chain_systems import chain_matrices, make_chain  # noqa: E402
+from _systems import chain_matrices, make_chain  # noqa: E402
 
 
 def dense_A_B(d):

@@ -6,16 +6,16 @@ import pytest
 import scipy.sparse.linalg as spla
 
 import warpsoft as ws
-from warpsoft import fem
-from warpsoft.equilibrium import residual
+from warpsoft.sim import forces as fem
+from warpsoft.linear.equilibrium import residual
 
-from conftest import shared_trunk_robot
+from _systems import shared_trunk_robot
 
 L, H = 0.05, 0.01
 
 
 def cable_beam(gravity=(0.0, -9.81, 0.0)):
-    mesh = ws.meshes.beam(size=(L, H, H), cells=(8, 2, 2))
+    mesh = ws.mesh.beam(size=(L, H, H), cells=(8, 2, 2))
     robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.35, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.02,
                          gravity=gravity)
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
@@ -106,7 +106,7 @@ def test_trunk_stiffness_is_spd_at_equilibrium():
 
 
 def first_frequency(nz, length=0.1, height=0.01, E=1e6, nu=0.3, rho=1000.0):
-    mesh = ws.meshes.beam(size=(length, height, height), cells=(10 * nz, nz, nz))
+    mesh = ws.mesh.beam(size=(length, height, height), cells=(10 * nz, nz, nz))
     robot = ws.SoftRobot(mesh, ws.Material(E, nu, rho), gravity=(0.0, 0.0, 0.0))
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
     lin = robot.linearize()
@@ -137,7 +137,7 @@ def test_bad_linearisation_requests():
     robot = cable_beam()
     with pytest.raises(ws.ModelError, match="u0"):
         robot.linearize([1.0])
-    mesh = ws.meshes.beam(size=(L, H, H), cells=(4, 1, 1))
+    mesh = ws.mesh.beam(size=(L, H, H), cells=(4, 1, 1))
     free = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0))
     with pytest.raises(ws.ModelError, match="no node is fixed"):
         free.linearize()

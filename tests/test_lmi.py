@@ -1,4 +1,4 @@
-"""Tests of warpsoft.lmi and warpsoft.controller on synthetic second-order systems.
+"""Tests of warpsoft.control.lmi and warpsoft.control.design on synthetic second-order systems.
 
 Every check compares against an independent truth: dense eigen-decompositions built with M^-1,
 the direct full-size LMI (cvxpy), matrix exponentials of the closed loop, scipy's CARE.
@@ -12,12 +12,12 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 sys.path.insert(0, os.path.dirname(__file__))
-from lmi_systems import (make_proj, modal_basis, pod_like_basis, random_basis,  # noqa: E402
-                         random_system, spring_chain, tet_beam)
+from _systems import (make_proj, modal_basis, pod_like_basis, random_basis,  # noqa: E402
+                      random_system, spring_chain, tet_beam)
 
-from warpsoft import lmi  # noqa: E402
-from warpsoft.controller import (Controller, choose_eps, closed_loop_stability,  # noqa: E402
-                                 design_controller, lqr_gain, open_loop_decay, reduced_model)
+from warpsoft.control import lmi
+from warpsoft.control.design import (Controller, choose_eps, closed_loop_stability,  # noqa: E402
+                                     design_controller, lqr_gain, open_loop_decay, reduced_model)
 from warpsoft.errors import LMIInfeasible  # noqa: E402
 
 cvxpy = pytest.importorskip("cvxpy")
@@ -429,7 +429,7 @@ def test_design_beyond_open_loop_rate_sparse_certificate():
 def test_pd_minus_feedback_without_feedback_decides_a0_itself(lift):
     """With L = 0 the test is the definiteness of A0 alone, whatever the lift: an A0 with one
     negative direction that G G^T (the lift) would cover is still not positive definite."""
-    from warpsoft.lmi import pd_minus_feedback
+    from warpsoft.control.lmi import pd_minus_feedback
 
     n = 30
     d = np.linspace(1.0, 3.0, n)

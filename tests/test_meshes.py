@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warpsoft import meshes
+from warpsoft.mesh import generators as meshes
 from warpsoft.errors import MeshError
-from warpsoft.mesh import TetMesh
+from warpsoft.mesh.tetmesh import TetMesh
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 TRUNK_DIR = SHARED / "meshes" / "softrobots-trunk"

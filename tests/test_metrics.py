@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from warpsoft.metrics import norms, oscillations, overshoot, projection, settling_time, summary, trajectory_summary
-from warpsoft.trajectory import Trajectory
+from warpsoft.io.metrics import norms, oscillations, overshoot, projection, settling_time, summary, trajectory_summary
+from warpsoft.sim.trajectory import Trajectory
 
 ZETA, W = 0.1, 2 * np.pi  # damping ratio, natural frequency [rad/s]
 SIGMA = ZETA * W

@@ -10,18 +10,18 @@ import numpy as np
 import pytest
 
 import warpsoft as ws
-from warpsoft.snapshots import chirp, step_release
+from warpsoft.reduction.snapshots import chirp, step_release
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def coarse():
-    mesh = ws.meshes.trunk(resolution=(2, 12))
+    mesh = ws.mesh.trunk(resolution=(2, 12))
     robot = ws.SoftRobot(mesh, ws.Material(450e3, 0.45, 1080.0), rayleigh_mass=0.1, rayleigh_stiffness=0.1,
                          gravity=(0.0, -9.81, 0.0))
     robot.fix_box((-0.02, -0.02, 0.0), (0.02, 0.02, 0.02))
-    for name, pts in ws.meshes.trunk_cables(mesh):
+    for name, pts in ws.mesh.trunk_cables(mesh):
         robot.add_cable(pts, name=name)
     lin = robot.linearize()
     m = robot.num_cables
@@ -121,7 +121,7 @@ def test_cli_linearize_passes_the_scenes_own_options_through(tmp_path):
         "import argparse\nimport numpy as np\nimport warpsoft as ws\nSEEN = []\n"
         "def parser():\n    p = argparse.ArgumentParser()\n    p.add_argument('--out')\n    return p\n"
         "def build_robot(args):\n    SEEN.append(args.out)\n"
-        "    mesh = ws.meshes.beam(size=(0.05, 0.01, 0.01), cells=(4, 1, 1))\n"
+        "    mesh = ws.mesh.beam(size=(0.05, 0.01, 0.01), cells=(4, 1, 1))\n"
         "    r = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0))\n"
         "    r.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))\n"
         "    r.add_cable([[0.01, 0.008, 0.005], [0.05, 0.008, 0.005]])\n    return r\n")

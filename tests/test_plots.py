@@ -5,8 +5,8 @@ import pytest
 matplotlib = pytest.importorskip("matplotlib")
 import matplotlib.image as mpimg  # noqa: E402
 
-from warpsoft.plots import plot_captured_energy, plot_norms, plot_reduced_states, plot_tensions  # noqa: E402
-from warpsoft.trajectory import Trajectory  # noqa: E402
+from warpsoft.io.plots import plot_captured_energy, plot_norms, plot_reduced_states, plot_tensions  # noqa: E402
+from warpsoft.sim.trajectory import Trajectory  # noqa: E402
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

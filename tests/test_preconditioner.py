@@ -9,22 +9,15 @@ import pytest
 import warp as wp
 
 import warpsoft as ws
-from warpsoft.batch import batch
+from warpsoft.sim.batch import batch
 from warpsoft.errors import ModelError
-from warpsoft.preconditioner import BlockJacobi, RotatedRestInverse, make_preconditioner
+from warpsoft.solvers import AutoPreconditioner, BlockJacobi, FusedCG, RotatedRestInverse, WarpCG, make
+from warpsoft.solvers.experimental import BlasRestInverse, HODLRRestInverse, StagedPackedRestInverse
 
-# the device-side CGs: warp.optim.linear's and the fused one (warpsoft.fused_cg)
+from _systems import beam, collocated_damping, robot_and_basis
+
+# the device-side CGs: warp.optim.linear's and the fused one (warpsoft.solvers.fused_cg)
 CG_SOLVERS = ["warp-cg", "fused-cg"]
-
-
-def beam(young=3e5, cells=(8, 2, 2), length=0.05):
-    mesh = ws.meshes.beam(size=(length, 0.01, 0.01), cells=cells)
-    robot = ws.SoftRobot(mesh, ws.Material(young, 0.45, 1000.0), rayleigh_mass=0.1, rayleigh_stiffness=0.05,
-                         gravity=(0.0, -9.81, 0.0))
-    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
-    robot.add_cable([[-0.01, 0.008, 0.005], [0.3 * length, 0.008, 0.005], [length, 0.008, 0.005]],
-                    pull_point=True, name="top")
-    return robot
 
 
 def rotation(axis, angle):
@@ -36,10 +29,10 @@ def rotation(axis, angle):
 def rigidly_rotated_solver(device, storage, Q, dtype="float64"):
     """A warp-cg solver with its matrix assembled at the rest shape turned by Q (no fixed nodes,
     so that the turned robot is unconstrained like the rest one)."""
-    mesh = ws.meshes.beam(size=(0.05, 0.01, 0.01), cells=(6, 2, 2))
+    mesh = ws.mesh.beam(size=(0.05, 0.01, 0.01), cells=(6, 2, 2))
     robot = ws.SoftRobot(mesh, ws.Material(3e5, 0.45, 1000.0), rayleigh_mass=0.1, rayleigh_stiffness=0.05)
-    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver="warp-cg",
-                       preconditioner="rotated-rest-inverse", preconditioner_storage=storage)
+    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype,
+                       linear_solver=WarpCG(preconditioner=RotatedRestInverse(storage=storage)))
     s, m = sim.solver, sim.model
     s.prepare(0.01)
     q = wp.array((mesh.nodes @ Q.T + 0.01).astype(m.np_dtype), dtype=m.vec3, device=m.device)
@@ -55,7 +48,7 @@ def test_rotated_rest_inverse_is_exact_under_a_rigid_rotation(device, dtype, sto
     assert isinstance(P, RotatedRestInverse)
     R = P.R.numpy()
     np.testing.assert_allclose(R, np.broadcast_to(Q, R.shape), atol=1e-10 if dtype == "float64" else 1e-5)
-    A = s._scipy_matrix()
+    A = s.step_matrix()
     x = np.random.default_rng(0).standard_normal(A.shape[0])
     r = wp.array((A @ x).reshape(-1, 3).astype(m.np_dtype), dtype=m.vec3, device=m.device)
     z = wp.zeros_like(r)
@@ -82,15 +75,16 @@ def test_dense_inverse_and_its_errors():
 def test_warp_cg_matches_sparse_lu(device, preconditioner, solver):
     u = [0.05]
     ref = ws.Simulator(beam(), dt=0.01, linear_solver="scipy-direct").run(0.1, tensions=u)
-    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-12,
-                       preconditioner=preconditioner)
+    sim = ws.Simulator(beam(), dt=0.01, device=device,
+                       linear_solver=make(solver, tol=1e-12, preconditioner=preconditioner))
     tr = sim.run(0.1, tensions=u)
     d = np.abs(ref.positions - ref.positions[0]).max()
     assert np.abs(tr.positions - ref.positions).max() < 1e-9 * d + 1e-15
     its = tr.info["linear_iterations"] / tr.info["steps"]
     if preconditioner == "rotated-rest-inverse":
-        assert its < 0.25 * ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-12,
-                                         preconditioner="block-jacobi").run(0.1, tensions=u).info[
+        assert its < 0.25 * ws.Simulator(beam(), dt=0.01, device=device,
+                                         linear_solver=make(solver, tol=1e-12, preconditioner="block-jacobi")
+                                         ).run(0.1, tensions=u).info[
                                              "linear_iterations"] / tr.info["steps"]
 
 
@@ -100,7 +94,7 @@ def test_device_side_step_matches_host_checked_step(device, solver):
     gives the host-checked step's states; its iterations and step counter are counted on the device."""
     out = {}
     for device_side in (False, True):
-        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-11)
+        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=make(solver, tol=1e-11))
         sim.control.tensions.assign(np.array([0.05], dtype=sim.model.np_dtype))
         s = sim.solver
         s.prepare(sim.dt)
@@ -117,8 +111,8 @@ def test_device_side_step_matches_host_checked_step(device, solver):
 @pytest.mark.parametrize("solver", CG_SOLVERS)
 def test_device_side_step_counts_unconverged_solves_and_reports_the_failing_step(device, solver):
     limit = 2e-4  # [m/s]: gravity makes the beam faster than this within the steps
-    sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-12, max_iterations=2,
-                       preconditioner="block-jacobi", max_speed=limit)
+    sim = ws.Simulator(beam(), dt=0.01, device=device, max_speed=limit,
+                       linear_solver=make(solver, tol=1e-12, max_iterations=2, preconditioner="block-jacobi"))
     s = sim.solver
     s.prepare(sim.dt)
     speeds = []
@@ -134,14 +128,12 @@ def test_device_side_step_counts_unconverged_solves_and_reports_the_failing_step
 
 def test_device_side_step_refuses_host_solvers():
     lu = ws.Simulator(beam(), dt=0.01)
-    with pytest.raises(ws.ModelError, match="warp-cg"):
+    with pytest.raises(ws.ModelError, match="device linear solver"):
         lu.solver.step(lu._states[0], lu._states[1], lu.control, lu.dt, device_side=True)
 
 
 def feedback_beam_and_gain():
     """The beam with two cables and a stiff collocated damping gain u = u0 - c H v (as in test_feedback)."""
-    from test_feedback import collocated_damping, robot_and_basis
-
     robot, lin, Wb = robot_and_basis()
     return robot, lin, Wb, collocated_damping(lin, Wb, 5.0)
 
@@ -151,13 +143,13 @@ def feedback_beam_and_gain():
 def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, graph, solver):
     """The implicit feedback's Woodbury solve as device work (captured in the graph) gives the host
     solve's trajectory and applied tensions; the exact reference is the sparse-LU host solve."""
-    from warpsoft.feedback import StateFeedback
+    from warpsoft.control.feedback import StateFeedback
 
     robot, lin, Wb, Lg = feedback_beam_and_gain()
     q_start = robot.equilibrium([0.3, 0.1]).positions
     runs = {}
     for name, opts in (("lu", dict(linear_solver="scipy-direct")),
-                       ("device", dict(device=device, linear_solver=solver, tol=1e-12, graph=graph))):
+                       ("device", dict(device=device, linear_solver=make(solver, tol=1e-12), graph=graph))):
         sim = ws.Simulator(robot, dt=0.01, initial_positions=q_start, **opts)
         fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0)
         # with warp-cg every step's Woodbury solve is device work, captured or not
@@ -174,12 +166,12 @@ def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, g
 def test_graph_replay_matches_uncaptured_steps(device, solver):
     """The captured, replayed step (a CUDA graph, or Warp's CPU graph on the cpu device) equals the
     uncaptured one; a solver that needs the host cannot be captured, and says so."""
-    with pytest.raises(ws.ModelError, match="graph=True needs linear_solver 'warp-cg' or 'fused-cg'"):
+    with pytest.raises(ws.ModelError, match=r"graph=True needs a device linear solver \(FusedCG, WarpCG\)"):
         ws.Simulator(beam(), dt=0.01, linear_solver="scipy-direct", graph=True)
     assert ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver).graph is (device != "cpu")
     runs = {}
     for graph in (False, True):
-        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=solver, tol=1e-11, graph=graph)
+        sim = ws.Simulator(beam(), dt=0.01, device=device, linear_solver=make(solver, tol=1e-11), graph=graph)
         runs[graph] = sim.run(0.2, tensions=lambda t, s: [0.05 + 0.05 * np.sin(20 * t)])
         assert sim.graph is graph and (len(sim._graphs) == 2) is graph
     d = np.abs(runs[False].positions - runs[False].positions[0]).max()
@@ -195,9 +187,10 @@ def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, devic
     alone = [ws.Simulator(beam(E), dt=0.01, linear_solver="scipy-direct").run(0.15, tensions=u)
              for E, u in zip(youngs, tensions)]
     joined, layout = batch([beam(E) for E in youngs])
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=solver, tol=1e-12,
-                       preconditioner_product=product,
-                       preconditioner_storage="float64" if product in ("gemm", "blas") else "float32")
+    storage = "float64" if product in ("gemm", "blas") else "float32"
+    pre = BlasRestInverse(storage=storage) if product == "blas" else RotatedRestInverse(product=product,
+                                                                                       storage=storage)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=make(solver, tol=1e-12, preconditioner=pre))
     sim.solver.prepare(sim.dt)
     P = sim.solver.preconditioner
     assert isinstance(P, RotatedRestInverse) and P.num_robots == 5 and P.dense().shape == (3 * beam().num_nodes,) * 2
@@ -219,15 +212,15 @@ def test_same_mesh_batch_shares_one_inverse_and_matches_runs_alone(device, devic
 def test_mixed_batch_falls_back_to_block_jacobi():
     joined, _ = batch([beam(cells=(8, 2, 2)), beam(cells=(6, 1, 2), length=0.04)])
     sim = ws.Simulator(joined, dt=0.01, linear_solver="warp-cg")
-    assert isinstance(make_preconditioner("auto", sim.solver, 0.01), BlockJacobi)
+    assert isinstance(AutoPreconditioner().build(sim.solver, 0.01), BlockJacobi)
     with pytest.raises(ws.ModelError, match="same mesh"):
-        make_preconditioner("rotated-rest-inverse", sim.solver, 0.01)
+        RotatedRestInverse().build(sim.solver, 0.01)
     with pytest.raises(ws.ModelError, match="preconditioner must be one of"):
-        ws.Simulator(beam(), dt=0.01, linear_solver="warp-cg", preconditioner="ilu")
+        ws.Simulator(beam(), dt=0.01, linear_solver=WarpCG(preconditioner="ilu"))
 
 
 def test_auto_takes_block_jacobi_above_the_dense_limit():
-    sim = ws.Simulator(beam(), dt=0.01, linear_solver="warp-cg", dense_max_dofs=30)
+    sim = ws.Simulator(beam(), dt=0.01, linear_solver=WarpCG(preconditioner=AutoPreconditioner(dense_max_dofs=30)))
     sim.solver.prepare(0.01)
     assert isinstance(sim.solver.preconditioner, BlockJacobi)
 
@@ -235,7 +228,6 @@ def test_auto_takes_block_jacobi_above_the_dense_limit():
 @pytest.mark.parametrize("robots_per_thread,product,storage,stage_x,group",
                          [(None, "gemv", "float64", False, 1), (2, "gemv", "float64", False, 1),
                           (None, "gemm", "float64", False, 1), (None, "gemm", "float32", False, 1),
-                          (None, "gemm", "float64", False, 3), (None, "gemm", "float32", False, 5),
                           (None, "hodlr", "float64", False, 0), (None, "hodlr", "float64", False, 1),
                           (None, "hodlr", "float64", False, 3), (None, "hodlr", "float32", False, 1),
                           (None, "blas", "float64", False, 1), (None, "blas", "float32", False, 1),
@@ -246,22 +238,26 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
     """z_b = R_b A_0^{-1} R_b^T r_b for every robot b of a batch, whatever the grouping of robots
     per thread (2 per thread leaves a padded group of one), the tiles of the gemm product
     (8 x 2 x 4 tiles: partial tiles in both directions, 5 robots in 3 column tiles; with float32
-    storage in a float64 state, its rows converted to float32 and back; `group` > 1: its inner
-    dimension split over that many thread blocks per output tile, summed by atomics; "hodlr": the
+    storage in a float64 state, its rows converted to float32 and back; "hodlr": the
     grouped products of the HODLR form's padded pieces, against the matrix that form stands for,
     `group` the most inner tiles a thread block sums (0: no split; 1: every piece split into
     single tiles)), the library GEMM ("blas": numpy's on the CPU, cuBLAS's on CUDA) or the packed
     upper-triangle blocks (8 x 8, the last one partial), with x read from global memory or
     staged in shared memory, one block or 4 per thread block (the last group partial)."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5, 5e5, 6e5)])
-    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="warp-cg", tol=1e-10)
+    sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=WarpCG(tol=1e-10))
     s, m = sim.solver, sim.model
-    P = s.preconditioner = RotatedRestInverse(s, sim.dt, storage=storage, robots_per_thread=robots_per_thread,
-                                              product=product, tile=(8, 2, 4), packed_block=8,
-                                              packed_stage_x=stage_x,
-                                              packed_blocks_per_group=group if product == "packed" else 1,
-                                              gemm_split_k=group if product == "gemm" else 1,
-                                              hodlr_max_k_tiles=group if product == "hodlr" else 8)
+    if product == "hodlr":
+        spec = HODLRRestInverse(storage=storage, tile=(8, 2, 4), max_k_tiles=group)
+    elif product == "blas":
+        spec = BlasRestInverse(storage=storage)
+    elif product == "packed" and (stage_x or group > 1):
+        spec = StagedPackedRestInverse(storage=storage, robots_per_thread=robots_per_thread, packed_block=8,
+                                       stage_x=stage_x, blocks_per_group=group)
+    else:
+        spec = RotatedRestInverse(storage=storage, robots_per_thread=robots_per_thread, product=product,
+                                  tile=(8, 2, 4), packed_block=8)
+    P = s.preconditioner = s.linear.preconditioner = spec.build(s, sim.dt)
     assert P.product == product
     if product == "hodlr":  # the split made as many problems as the pieces have inner tiles
         problems = sum(len(a) for _, (a, *_), *_ in P.hodlr_launches)
@@ -293,38 +289,35 @@ def test_batched_dense_product_matches_numpy(device, robots_per_thread, product,
 def test_gemm_product_converts_other_storage_types_and_auto_picks_it_for_large_batches():
     joined, _ = batch([beam() for _ in range(3)])
     sim = ws.Simulator(joined, dt=0.01, linear_solver="warp-cg")
-    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", product="gemm").gemm_cast is not None
-    assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", product="gemm").gemm_cast is None
-    assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=3).product == "gemm"
-    assert RotatedRestInverse(sim.solver, sim.dt, storage="float64", gemm_min_robots=4).product == "gemv"
-    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=3).product == "gemm"
-    assert RotatedRestInverse(sim.solver, sim.dt, storage="float32", gemm_min_robots=4).product == "gemv"
-    for split in (0, 9):  # the beam's 243 DOFs per robot make 8 inner tiles of 32
-        with pytest.raises(ModelError, match="gemm_split_k must be between 1 and the product's 8 inner tiles"):
-            RotatedRestInverse(sim.solver, sim.dt, product="gemm", gemm_split_k=split)
+    s, h = sim.solver, sim.dt
+    assert RotatedRestInverse(storage="float32", product="gemm").build(s, h).gemm_cast is not None
+    assert RotatedRestInverse(storage="float64", product="gemm").build(s, h).gemm_cast is None
+    assert RotatedRestInverse(storage="float64", gemm_min_robots=3).build(s, h).product == "gemm"
+    assert RotatedRestInverse(storage="float64", gemm_min_robots=4).build(s, h).product == "gemv"
+    assert RotatedRestInverse(storage="float32", gemm_min_robots=3).build(s, h).product == "gemm"
+    assert RotatedRestInverse(storage="float32", gemm_min_robots=4).build(s, h).product == "gemv"
     single = ws.Simulator(beam(), dt=0.01, linear_solver="fused-cg")
-    assert RotatedRestInverse(single.solver, single.dt).product == "packed"
+    assert RotatedRestInverse().build(single.solver, single.dt).product == "packed"
 
 
 def test_preconditioner_options_are_checked_and_reach_the_gemm_product(device):
-    """preconditioner_options reach the class built (tile and threads of the gemm product, whose
-    batch run then matches the default tiles' to the solve's tolerance); unknown names fail
-    with the names that would do."""
+    """The preconditioner's options reach the object built (tile and threads of the gemm product,
+    whose batch run then matches the default tiles' to the solve's tolerance); unknown names
+    fail."""
     joined, layout = batch([beam(E) for E in (2e5, 3e5, 4e5)])
     runs = {}
     for tile, threads in (((64, 64, 32), 128), ((8, 16, 8), 32)):
-        sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver="fused-cg", tol=1e-10,
-                           preconditioner_product="gemm", preconditioner_storage="float64",
-                           preconditioner_options=dict(tile=tile, block_dim=threads))
+        pre = RotatedRestInverse(product="gemm", storage="float64", tile=tile, block_dim=threads)
+        sim = ws.Simulator(joined, dt=0.01, device=device, linear_solver=FusedCG(tol=1e-10, preconditioner=pre))
         runs[tile] = sim.run(0.05, tensions=layout.join([[0.2], [0.1], [0.3]])).positions
         P = sim.solver.preconditioner
         assert P.product == "gemm" and P.tile == tile and P.block_dim == threads
     d = np.abs(runs[(64, 64, 32)][-1] - runs[(64, 64, 32)][0]).max()
     assert np.abs(runs[(8, 16, 8)] - runs[(64, 64, 32)]).max() <= 1e-7 * d
-    with pytest.raises(ModelError, match=r"\['tiles'\] are not options of 'rotated-rest-inverse'"):
-        make_preconditioner("rotated-rest-inverse", sim.solver, sim.dt, options={"tiles": (8, 8, 8)})
-    with pytest.raises(ModelError, match="are not options of 'block-jacobi'; it takes none"):
-        make_preconditioner("block-jacobi", sim.solver, sim.dt, options={"tile": (8, 8, 8)})
+    with pytest.raises(TypeError, match="tiles"):
+        RotatedRestInverse(tiles=(8, 8, 8))
+    with pytest.raises(TypeError, match="takes no arguments"):
+        BlockJacobi(tile=(8, 8, 8))
 
 
 @pytest.mark.parametrize("max_k_tiles", [None, 1, 3, 4, 100])
@@ -332,7 +325,7 @@ def test_grouped_problems_cover_each_inner_range_once(max_k_tiles):
     """Each problem's inner range [0, rows) is cut into contiguous parts of at most max_k_tiles
     tiles (near-equal), which read A's and B's matching columns and rows and add into the same
     output columns."""
-    from kernels.precond import grouped_problems
+    from warpsoft.kernels.preconditioner_products import grouped_problems
 
     a_col, c_col, rows, tk = [0, 40, 120], [7, 3, 11], 40, 4  # 10 tiles per problem
     a, b, k, c = grouped_problems(a_col, c_col, rows, tk, max_k_tiles)

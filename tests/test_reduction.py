@@ -7,8 +7,11 @@ import pytest
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from chain_systems import make_chain
-from warpsoft.reduction import (Projection, ReducedModel, ReductionError, Snapshots, modal, pod, sobt)
+from _systems import make_chain
+from warpsoft.reduction.projection import Projection, ReducedModel
+from warpsoft.errors import ReductionError
+from warpsoft.reduction.snapshots import Snapshots
+from warpsoft.reduction.reductors import modal, pod, sobt
 
 HAS_PYMOR = importlib.util.find_spec("pymor") is not None
 HAS_CONTROL = importlib.util.find_spec("control") is not None
@@ -19,7 +22,7 @@ pytestmark = pytest.mark.usefixtures("one_blas_thread")
 
 # ----------------------------------------------------------------------------- synthetic model
 def chain(N=12, lumped=False, m=2, seed=0, fixed_first=True):
-    """The mass-spring chain of chain_systems with the tip as output. Node 0 is clamped (unless
+    """The mass-spring chain of _systems with the tip as output. Node 0 is clamped (unless
     fixed_first=False, which leaves only the tip's y fixed: K is singular, rigid-body modes)."""
     fixed = (((0, 0), (0, 1), (0, 2)) if fixed_first else ()) + (("last", 1),)
     return make_chain(N, lumped, m, seed, fixed=fixed)[0]

@@ -2,7 +2,7 @@
 stable at dt = 0.01 s, and its static shape is an equilibrium of the dynamics."""
 import numpy as np
 
-from conftest import shared_trunk_robot
+from _systems import shared_trunk_robot
 
 import warpsoft as ws
 

@@ -5,9 +5,9 @@ import pytest
 pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom, UsdUtils  # noqa: E402
 
-import warpsoft.usd as wsusd  # noqa: E402
-from warpsoft.trajectory import Trajectory  # noqa: E402
-from warpsoft.usd import MissingFolderError, USDExportError, read_points, surface_node_map, write  # noqa: E402
+import warpsoft.io.usd as wsusd  # noqa: E402
+from warpsoft.sim.trajectory import Trajectory  # noqa: E402
+from warpsoft.io.usd import MissingFolderError, USDExportError, read_points, surface_node_map, write  # noqa: E402
 
 FPS = 60.0
 EXTS = ["usda", "usdc"]

@@ -9,7 +9,7 @@ L, H = 0.05, 0.01
 
 @pytest.fixture
 def mesh():
-    return ws.meshes.beam(size=(L, H, H), cells=(5, 1, 1))
+    return ws.mesh.beam(size=(L, H, H), cells=(5, 1, 1))
 
 
 @pytest.mark.parametrize("kw, match", [

@@ -5,30 +5,46 @@ linearisation around a static equilibrium, structure-preserving model
 reduction, and reduced-order LMI state feedback whose stability is proven on
 the full-order model (Thieffry, Kruszewski, Guerra, Duriez, ECC 2018).
 SI units everywhere: m, kg, s, N, Pa.
+
+Layers, each importing only the ones above it in this list: `kernels` (Warp kernels),
+`errors`, `mesh`, `solvers`, `sim`, `linear`, `reduction`, `control`, `io`; `robots` (ready-made
+robots) and `cli` sit on top.
 """
-import warp as _wp
-
-# Warp's own logging: keep module-load timings and the init banner out of users' output
-if hasattr(_wp, "LOG_WARNING"):
-    _wp.config.log_level = _wp.LOG_WARNING
-else:  # older warp-lang
-    _wp.config.quiet = True
-
-from . import batch, meshes, metrics, usd  # noqa: E402
-from .cable import Cable  # noqa: E402
-from .controller import (Certificate, Controller, choose_eps, design_controller, lqr_gain,  # noqa: E402
-                         open_loop_decay)
-from .equilibrium import Equilibrium  # noqa: E402
-from .errors import (ConvergenceError, LMIInfeasible, MeshError, ModelError, SimulationError,  # noqa: E402
-                     WarpsoftError)
-from .feedback import StateFeedback  # noqa: E402
-from .linear_model import LinearModel  # noqa: E402
-from .material import Material  # noqa: E402
-from .mesh import TetMesh  # noqa: E402
-from .reduction import Projection, ReducedModel, Snapshots, modal, pod, sobt  # noqa: E402
-from .robot import SoftRobot  # noqa: E402
-from .simulator import Simulator  # noqa: E402
-from .snapshots import collect_snapshots  # noqa: E402
-from .trajectory import Trajectory  # noqa: E402
+from warpsoft import io, mesh, solvers
+from warpsoft.control.design import Certificate, Controller, choose_eps, design_controller, lqr_gain, open_loop_decay
+from warpsoft.control.feedback import StateFeedback
+from warpsoft.errors import (CertificateFailed, ConvergenceError, InvalidEps, LMIInfeasible, MeshError,
+                             MissingFolderError, ModelError, ReductionError, SimulationError, Undecided,
+                             USDExportError, WarpsoftError)
+from warpsoft.io import metrics, plots, usd
+from warpsoft.linear.equilibrium import Equilibrium
+from warpsoft.linear.linear_model import LinearModel
+from warpsoft.mesh.tetmesh import TetMesh
+from warpsoft.reduction.projection import Projection, ReducedModel
+from warpsoft.reduction.reductors import modal, pod, sobt
+from warpsoft.reduction.snapshots import Snapshots, collect_snapshots
+from warpsoft.robots import softrobots_trunk, trunk_robot
+from warpsoft.sim.batch import batch
+from warpsoft.sim.cable import Cable
+from warpsoft.sim.material import Material
+from warpsoft.sim.robot import SoftRobot
+from warpsoft.sim.simulator import Simulator
+from warpsoft.sim.trajectory import Trajectory
 
 __version__ = "0.1.0"
+
+__all__ = [
+    # the robot and its simulation
+    "TetMesh", "Material", "Cable", "SoftRobot", "Simulator", "Trajectory", "batch", "trunk_robot",
+    "softrobots_trunk",
+    # linearisation, reduction, control
+    "Equilibrium", "LinearModel", "Snapshots", "collect_snapshots", "Projection", "ReducedModel", "pod", "modal",
+    "sobt", "design_controller", "Controller", "Certificate", "StateFeedback", "choose_eps", "lqr_gain",
+    "open_loop_decay",
+    # subpackages and output modules
+    "mesh", "solvers", "io", "usd", "metrics", "plots",
+    # errors
+    "WarpsoftError", "MeshError", "ModelError", "SimulationError", "ConvergenceError", "LMIInfeasible",
+    "InvalidEps", "Undecided", "CertificateFailed", "ReductionError", "USDExportError", "MissingFolderError",
+    "__version__",
+]

@@ -1,3 +1,3 @@
-from .cli import main
+from warpsoft.cli import main
 
 main()

@@ -49,9 +49,9 @@ def cmd_linearize(args, rest):
 def cmd_design(args, rest):
     import numpy as np
 
-    from .controller import design_controller
-    from .linear_model import LinearModel
-    from .reduction import Projection
+    from warpsoft.control.design import design_controller
+    from warpsoft.linear.linear_model import LinearModel
+    from warpsoft.reduction.projection import Projection
 
     lin = LinearModel.load(args.model)
     proj = Projection.load(args.projection)
@@ -64,16 +64,28 @@ def cmd_design(args, rest):
 
 
 def cmd_export_usd(args, rest):
-    from . import usd
-    from .trajectory import Trajectory
+    from warpsoft.io import usd
+    from warpsoft.sim.trajectory import Trajectory
 
     tr = Trajectory.load(args.trajectory)
     path = usd.write(tr, args.output, fps=args.fps)
     print(f"{tr.num_frames} samples over {tr.duration:.3g} s -> {path}")
 
 
+def quiet_warp():
+    """Keep Warp's module-load timings and init banner out of a command's output (Warp's own
+    global configuration: the command line sets it, importing warpsoft does not)."""
+    import warp as wp
+
+    if hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
+    else:  # older warp-lang
+        wp.config.quiet = True
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
+    quiet_warp()
     ap = argparse.ArgumentParser(prog="warpsoft", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="verb", required=True)
     p = sub.add_parser("run", help="run a scene script", add_help=False)

@@ -1,4 +1,4 @@
-"""Exceptions raised by warpsoft.
+"""Every exception warpsoft raises, in one place.
 
 Every error says what was wrong, where (which tetrahedron, node, cable point or
 step) and what to do about it.
@@ -35,3 +35,27 @@ class ConvergenceError(WarpsoftError, RuntimeError):
 
 class LMIInfeasible(WarpsoftError, RuntimeError):
     """A controller design request cannot be met; the message says what is achievable."""
+
+
+class InvalidEps(LMIInfeasible, ValueError):
+    """eps <= 0, or P_eps of eq. (37) is not positive definite (V is not a Lyapunov function)."""
+
+
+class Undecided(WarpsoftError, RuntimeError):
+    """A factorisation could not decide an inertia (breakdown or too large a backward error)."""
+
+
+class CertificateFailed(WarpsoftError, RuntimeError):
+    """A designed gain failed its own independent full-order check (a numerical failure)."""
+
+
+class ReductionError(WarpsoftError, ValueError):
+    """Invalid input to a reductor (bad ranks, sizes, empty or rank-deficient data)."""
+
+
+class USDExportError(WarpsoftError, ValueError):
+    """The trajectory or the export request cannot be written as USD."""
+
+
+class MissingFolderError(WarpsoftError, FileNotFoundError):
+    """The folder of the output path does not exist."""

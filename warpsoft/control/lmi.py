@@ -1,0 +1,768 @@
+r"""LMI algebra of the reduced-order controllers (paper sections III-B and IV, eqs. 24-41).
+
+On the full-order linear model (9), x = (v, d), A = [[-M^-1 D, -M^-1 K], [I, 0]],
+B = [[M^-1 H^T], [0]], with the reduced feedback (26) u = L xi_r, xi_r = W^T x: the Lyapunov
+matrices P = blkdiag(M, K) (energy, eq. 24/31) and P_eps of Theorems 1-2 (eq. 32, 37); the decrease
+condition (34)-(35) written with P A and P B multiplied out (no M^-1); its exact reduction, by a
+congruence and Haynsworth's inertia additivity, to an inertia count of a sparse matrix plus an
+(m + r) x (m + r) LMI in L (`reduced_test`, `max_decay`, `solve_gain_lmi`); inertia decided by
+no-pivoting LDL^T with a backward-error bound (`factor_symmetric`, `is_positive_definite`) and
+the independent full-order checks (`check_extended`, `check_energy`). ``lambda`` is the decay rate
+of V (the state's norm decays at lambda / 2). The derivation is in docs/theory.md. One concept,
+the full-order decrease condition and its exact reduction, kept in one module (~750 lines) so that
+the algebra reads in one place; its inertia decisions are in warpsoft.control.inertia.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from warpsoft.errors import CertificateFailed, InvalidEps, LMIInfeasible, Undecided
+
+__all__ = [
+    "InvalidEps", "Undecided", "CertificateFailed", "full_energy_design", "Factorization",
+    "factor_symmetric", "is_positive_definite", "lowrank_inertia", "pd_minus_feedback",
+    "system_matrices", "lyapunov_matrix", "sym_PA", "input_matrix", "phi",
+    "check_p_eps", "open_loop_decay", "pencil_eigs", "ReducedTest", "reduced_test", "max_decay",
+    "MaxDecay", "reduced_gain", "solve_gain_lmi", "full_max_decay", "full_design", "full_feasible",
+    "ClosedLoopCheck", "check_extended", "check_energy", "energy_design", "pd_plus_lowrank",
+]
+
+from warpsoft.control.inertia import (_U, Factorization, factor_symmetric, is_positive_definite,  # noqa: F401
+                                       lowrank_inertia, pd_minus_feedback, pd_plus_lowrank)
+
+
+def system_matrices(lin):
+    """(M, K, D, H) as CSR (H: m x n)."""
+    M, K, D = (sp.csr_matrix(getattr(lin, k)) for k in ("M", "K", "D"))
+    H = sp.csr_matrix(lin.H)
+    n = M.shape[0]
+    for name, A in (("M", M), ("K", K), ("D", D)):
+        if A.shape != (n, n):
+            raise ValueError(f"lin.{name} has shape {A.shape}, expected ({n}, {n})")
+    if H.shape[1] != n:
+        raise ValueError(f"lin.H has shape {H.shape}, expected (m, {n})")
+    return M, K, D, H
+
+
+def _W_of(proj):
+    if getattr(proj, "W", None) is not None:
+        return np.asarray(proj.W, float)
+    Wv, Wd = np.asarray(proj.Wv, float), np.asarray(proj.Wd, float)
+    n = Wv.shape[0]
+    W = np.zeros((2 * n, Wv.shape[1] + Wd.shape[1]))
+    W[:n, :Wv.shape[1]] = Wv
+    W[n:, Wv.shape[1]:] = Wd
+    return W
+
+
+def lyapunov_matrix(lin, eps):
+    """P of V = x^T P x: P_eps of eq. (32)/(37) for eps > 0; blkdiag(M, K) (eq. 24) for eps = 0."""
+    M, K, D, _ = system_matrices(lin)
+    if eps == 0:
+        return sp.block_diag([M, K], format="csr")
+    return sp.bmat([[(1 + eps) * M, eps * M], [eps * M, (1 + eps) * K + eps * D]], format="csr")
+
+
+def sym_PA(lin, eps):
+    """P A + A^T P = blkdiag(-2((1+eps) D - eps M), -2 eps K) (eq. 34); [-2D, 0] if eps = 0."""
+    M, K, D, _ = system_matrices(lin)
+    if eps == 0:
+        return sp.block_diag([-2.0 * D, sp.csr_matrix(K.shape)], format="csr")
+    return sp.block_diag([-2.0 * ((1 + eps) * D - eps * M), -2.0 * eps * K], format="csr")
+
+
+def input_matrix(lin, eps):
+    """G = P B = [(1+eps) H^T; eps H^T] (dense 2n x m); [H^T; 0] for eps = 0."""
+    _, _, _, H = system_matrices(lin)
+    Ht = H.T.toarray()
+    return np.vstack([(1 + eps) * Ht, eps * Ht]) if eps else np.vstack([Ht, np.zeros_like(Ht)])
+
+
+def phi(lin, eps, lam):
+    """Phi(lambda) = sym(P A) + lambda P (sparse 2n x 2n)."""
+    return (sym_PA(lin, eps) + lam * lyapunov_matrix(lin, eps)).tocsc()
+
+
+# ----------------------------------------------------------------------------------------------
+# eps: P_eps > 0 exactly, open-loop rate
+# ----------------------------------------------------------------------------------------------
+def check_p_eps(lin, eps, find_limit=True):
+    """Check P_eps > 0 exactly (Theorem 2 needs V > 0); raise :class:`InvalidEps` otherwise.
+
+    P_eps > 0 iff (1+eps) M > 0 and its Schur complement (1+eps) K + eps D - eps^2/(1+eps) M > 0
+    (exact: the off-diagonal block is eps M, so M^-1 cancels and the complement stays sparse).
+    Both n x n tests are positive-pivot LDL^T tests with a shift above the backward-error bound
+    (:func:`is_positive_definite`). Returns a dict with the evidence.
+    """
+    if not (isinstance(eps, (int, float, np.floating)) and np.isfinite(eps)) or eps <= 0:
+        raise InvalidEps(f"eps must be a finite number > 0 (got {eps!r}); Theorem 2's V is "
+                         "x^T P_eps x with eps > 0; eps = 0 is the energy design (31)")
+    M, K, D, _ = system_matrices(lin)
+    okM, fM = is_positive_definite(M)
+    if not okM:
+        raise InvalidEps("M is not positive definite: no eps gives P_eps > 0")
+    Sc = (1 + eps) * K + eps * D - (eps ** 2 / (1 + eps)) * M
+    ok, f = is_positive_definite(Sc)
+    if not ok:
+        msg = (f"P_eps is not positive definite for eps = {eps:g}: its Schur complement "
+               f"(1+eps) K + eps D - eps^2/(1+eps) M has {f.neg + f.zero} non-positive pivot(s) "
+               "in an LDL^T factorisation, so V = x^T P_eps x is not a Lyapunov function.")
+        if find_limit:
+            lo, hi = 0.0, float(eps)
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                good = is_positive_definite((1 + mid) * K + mid * D - (mid ** 2 / (1 + mid)) * M,
+                                            rigorous=False)[0]
+                lo, hi = (mid, hi) if good else (lo, mid)
+                if hi - lo < 1e-3 * hi:
+                    break
+            msg += f" P_eps > 0 holds for 0 < eps <= {lo:.4g} (checked); choose eps there."
+        raise InvalidEps(msg)
+    return dict(eps=float(eps), schur_shift=f.shift, schur_err=f.err, method=f.method)
+
+
+def _block_pd_solver(lin, eps):
+    """If -sym(P A) = blkdiag(2((1+eps) D - eps M), 2 eps K) is PD (all LDL^T pivots of both
+    blocks positive), return a solver for it built on those two n x n factorisations."""
+    M, K, D, _ = system_matrices(lin)
+    n = M.shape[0]
+    if eps == 0:
+        return None
+    fs = []
+    for B in (2.0 * ((1 + eps) * D - eps * M), 2.0 * eps * K):
+        try:
+            f = factor_symmetric(B)
+        except Undecided:
+            return None
+        if f.neg or f.zero:
+            return None
+        fs.append(f)
+    (f1, f2) = fs
+
+    def solve(b):
+        b = np.asarray(b).ravel()
+        return np.concatenate([f1.scale * f1.solve(f1.scale * b[:n]),
+                               f2.scale * f2.solve(f2.scale * b[n:])])
+    return solve
+
+
+def pencil_eigs(lin, eps, k, dense_max=400):
+    """The k smallest generalised eigenvalues mu of (-sym(P A), P) (estimates, ascending).
+
+    pos(Phi(lambda)) = #{mu < lambda}. Dense for 2n <= dense_max, else shift-invert Lanczos
+    (eigsh) around a shift sigma0 < mu_1 (sigma0 = 0 when -sym(P A) > 0, checked exactly).
+    """
+    P = lyapunov_matrix(lin, eps).tocsc()
+    A = (-sym_PA(lin, eps)).tocsc()
+    n2 = P.shape[0]
+    k = int(min(k, n2 - 2))
+    if n2 <= dense_max:
+        w = sla.eigh(A.toarray(), P.toarray(), eigvals_only=True)
+        return np.sort(w)[:k]
+    solve = _block_pd_solver(lin, eps)
+    sigma = 0.0
+    if solve is None:
+        # find sigma0 < mu_1 by exact PD tests of -Phi(sigma0), decreasing sigma0
+        sigma = -1.0
+        for _ in range(60):
+            if is_positive_definite(A - sigma * P, rigorous=False)[0]:
+                break
+            sigma *= 4.0
+        lu = spla.splu((A - sigma * P).tocsc())
+        solve = lu.solve
+    op = spla.LinearOperator((n2, n2), matvec=solve, dtype=float)
+    v0 = np.random.default_rng(0).standard_normal(n2)   # deterministic start vector
+    w = spla.eigsh(A, k=k, M=P, sigma=sigma, which="LM", OPinv=op, return_eigenvectors=False,
+                   tol=1e-10, v0=v0)
+    return np.sort(w)
+
+
+def open_loop_decay(lin, eps, rtol=1e-6):
+    """The largest rate lambda that L = 0 certifies with V = x^T P_eps x (eq. 34, 37).
+
+    mu_1 = sup{lambda : sym(P A) + lambda P < 0}, the smallest generalised eigenvalue of
+    (-sym(P A), P). Estimated by :func:`pencil_eigs` and then bracketed exactly:
+    -Phi(mu_1 (1 - rtol)) > 0 is proved by a positive-pivot factorisation and
+    -Phi(mu_1 (1 + rtol)) > 0 is refuted (bisection if the estimate is off). Returns the
+    proved lower end. lambda is the rate of V; the state norm decays at lambda / 2.
+    eps = 0 (energy, eq. 31): returns 0.0 (the d-d block of V' is identically zero).
+    """
+    if eps == 0:
+        return 0.0
+    check_p_eps(lin, eps, find_limit=False)
+    return _open_loop_bracket(lin, eps, rtol)[0]
+
+
+def _open_loop_bracket(lin, eps, rtol, mu_est=None):
+    if mu_est is None:
+        mu_est = float(pencil_eigs(lin, eps, 1)[0])
+    SPA, P = sym_PA(lin, eps), lyapunov_matrix(lin, eps)
+
+    def pd(lam):
+        return is_positive_definite(-(SPA + lam * P), rigorous=False)[0]
+    h = rtol * max(abs(mu_est), 1e-12)
+    lo, hi = mu_est - h, mu_est + h
+    if not pd(lo):
+        hi = lo
+        step = max(abs(mu_est), 1.0)
+        lo = hi - step
+        while not pd(lo):
+            hi, step = lo, 2 * step
+            lo = hi - step
+    elif pd(hi):
+        lo = hi
+        step = max(abs(mu_est), 1.0) * 1e-3
+        hi = lo + step
+        while pd(hi):
+            lo, step = hi, 2 * step
+            hi = lo + step
+    while hi - lo > 2 * h:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if pd(mid) else (lo, mid)
+    return lo, hi
+
+
+# ----------------------------------------------------------------------------------------------
+# The reduced (exact) feasibility test and the largest rate
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class ReducedTest:
+    """Result of the exact test (i) + (ii) at one lambda (see the module docstring)."""
+
+    lam: float
+    feasible: bool
+    cond_i: bool
+    cond_ii: bool
+    pos_phi: int
+    pos_R: int
+    S_hat: np.ndarray | None      # S in scaled coordinates (q x q)
+    sG: np.ndarray | None         # L_hat = diag(sG) L diag(sF)
+    sF: np.ndarray | None
+    m: int
+    r: int
+    reason: str
+    details: dict = field(default_factory=dict)
+
+    def to_hat(self, L):
+        return self.sG[:, None] * np.asarray(L) * self.sF[None, :]
+
+    def from_hat(self, Lh):
+        return np.asarray(Lh) / self.sG[:, None] / self.sF[None, :]
+
+
+def _normalised_N(f, G, F):
+    Gh, Fh = f.scale[:, None] * G, f.scale[:, None] * F
+    sG, sF = np.linalg.norm(Gh, axis=0), np.linalg.norm(Fh, axis=0)
+    if np.any(sG == 0) or np.any(sF == 0):
+        raise ValueError("a column of G = P B or of F = W is zero")
+    Nh = np.hstack([Gh / sG, Fh / sF])
+    sv = np.linalg.svd(Nh, compute_uv=False)
+    if sv[-1] < 1e-10 * sv[0]:
+        raise ValueError("N = [P B, W] is (numerically) rank deficient: the reformulation needs "
+                         "independent actuator directions and basis vectors")
+    return Nh, sG, sF
+
+
+def reduced_test_phi(Phi, G, F, lam=float("nan"), rel_tol=None, **kw):
+    """The exact test of Phi + G L F^T + F L^T G^T < 0 for some L (conditions (i), (ii))."""
+    m, r = G.shape[1], F.shape[1]
+    try:
+        f = factor_symmetric(Phi, **kw)
+    except Undecided as e:
+        return ReducedTest(lam, False, False, False, -1, -1, None, None, None, m, r,
+                           f"undecided: {e}")
+    if f.zero:
+        return ReducedTest(lam, False, False, False, f.pos, -1, None, None, None, m, r,
+                           "Phi(lambda) is singular (a pencil eigenvalue sits at lambda)")
+    Nh, sG, sF = _normalised_N(f, G, F)
+    Rh = Nh.T @ f.solve(Nh)
+    Rh = 0.5 * (Rh + Rh.T)
+    wR, VR = np.linalg.eigh(Rh)
+    # numerical singularity only: R is legitimately ill-conditioned next to a pencil eigenvalue
+    # (a rank-one part ~ 1/(lambda - mu)), which does not spoil S = R^-1 or the sign count
+    if rel_tol is None:
+        rel_tol = 64 * len(wR) * _U
+    tol = rel_tol * np.max(np.abs(wR))
+    details = dict(err=f.err, method=f.method, R_eigs=wR.tolist())
+    if np.any(np.abs(wR) <= tol):
+        return ReducedTest(lam, False, False, False, f.pos, -1, None, sG, sF, m, r,
+                           "N^T Phi^-1 N is singular: condition (i) fails", details)
+    pos_R = int(np.sum(wR > 0))
+    cond_i = pos_R == f.pos
+    Sh = (VR / wR) @ VR.T
+    Sh = 0.5 * (Sh + Sh.T)
+    e11 = np.linalg.eigvalsh(Sh[:m, :m]).max()
+    e22 = np.linalg.eigvalsh(Sh[m:, m:]).max()
+    cond_ii = bool(e11 < 0 and e22 < 0)
+    details.update(S11_max_eig=float(e11), S22_max_eig=float(e22))
+    if not cond_i:
+        reason = (f"condition (i) fails: Phi has {f.pos} positive eigenvalue(s), "
+                  f"N^T Phi^-1 N has {pos_R}")
+    elif not cond_ii:
+        reason = "condition (ii) fails: S_11 or S_22 is not negative definite"
+    else:
+        reason = "feasible"
+    return ReducedTest(lam, bool(cond_i and cond_ii), bool(cond_i), cond_ii, f.pos, pos_R, Sh,
+                       sG, sF, m, r, reason, details)
+
+
+def reduced_test(lin, W, eps, lam, **kw):
+    """Exact test: is there L with sym(P A_cl) + lambda P < 0 (eq. 37, or 31 for eps = 0)?"""
+    if eps == 0:
+        raise ValueError("the reformulation does not apply to the energy design (Phi is singular); "
+                         "use energy_design")
+    return reduced_test_phi(phi(lin, eps, lam), input_matrix(lin, eps), np.asarray(W, float),
+                            lam=lam, **kw)
+
+
+@dataclass
+class MaxDecay:
+    """lambda* = sup of the certified rates: lower <= lambda* <= upper; lower is certified."""
+
+    lower: float
+    upper: float
+    open_loop: float
+    mus: np.ndarray
+    history: list
+
+    @property
+    def lam(self):
+        return self.lower
+
+
+def max_decay(lin, W, eps, rtol=1e-4, mus=None):
+    """The largest rate lambda* that any gain L certifies with P_eps fixed (exact bisection).
+
+    All lambda < mu_1 are feasible (L = 0, proved by a factorisation in
+    :func:`open_loop_decay`); lambda >= mu_{min(m,r)+1} is impossible. The first probe is just
+    above mu_1 (where lambda* usually sits: the gain barely moves the certified rate), then
+    bisection with the exact test :func:`reduced_test` to relative width rtol.
+    """
+    W = np.asarray(W, float)
+    m = system_matrices(lin)[3].shape[0]
+    r = W.shape[1]
+    k = min(m, r) + 1
+    if mus is None:
+        mus = pencil_eigs(lin, eps, k + 1)
+    mu1_lo, mu1_hi = _open_loop_bracket(lin, eps, min(rtol, 1e-6), mu_est=float(mus[0]))
+    mus = np.array(mus, float)
+    mus[0] = 0.5 * (mu1_lo + mu1_hi)
+    scale = max(abs(mus[0]), 1e-12)
+    history = []
+
+    def test(lam):
+        # keep away from the pencil eigenvalues, where Phi is singular
+        for mu in mus:
+            if abs(lam - mu) < 1e-8 * scale:
+                lam = mu + 2e-8 * scale
+        t = reduced_test(lin, W, eps, lam)
+        history.append((lam, t.feasible, t.reason))
+        return t.feasible
+
+    lo = mu1_lo
+    hi = float(mus[k - 1]) if len(mus) >= k else np.inf
+    probe = mu1_hi + max(rtol, 1e-7) * scale
+    if not np.isfinite(hi) or probe < hi:
+        if not test(probe):
+            hi = probe
+        else:
+            lo = probe
+            if not np.isfinite(hi):
+                hi = lo + scale
+            while test(hi):            # the estimate of mu_k was off: expand
+                lo, hi = hi, hi + 2 * (hi - lo)
+    while hi - lo > rtol * max(abs(lo), scale):
+        mid = 0.5 * (lo + hi)
+        if test(mid):
+            lo = mid
+        else:
+            hi = mid
+    return MaxDecay(float(lo), float(hi), float(mu1_lo), mus, history)
+
+
+# ----------------------------------------------------------------------------------------------
+# Objectives over the certified set (small SDPs)
+# ----------------------------------------------------------------------------------------------
+def solve_gain_lmi(S_hat, m, r, to_true, objective="min_gain", target_hat=None, gain_bound=None,
+                   tau_rel=1e-3, solver="CLARABEL"):
+    """Pick L_hat in {S_hat + J(L_hat) <= -tau I} by a convex objective (small SDP).
+
+    S_hat: q x q (scaled); to_true(Lh_expr_or_array) maps scaled -> true gain (elementwise
+    scaling, works on cvxpy expressions). objective: "min_gain" (min ||L||_F), "nearest" (min
+    ||L - target||_F; target_hat is the target's *true* gain here), "gain_bound" (max depth tau
+    subject to ||L||_2 <= gain_bound). gain_bound also constrains the other objectives.
+    tau = tau_rel * tau_max, with tau_max = min(-eig_max(S_11), -eig_max(S_22)) the deepest
+    depth (attained by L_hat = -S_12). Returns (L_hat, info).
+    """
+    import cvxpy as cp
+
+    q = m + r
+    S11, S22, S12 = S_hat[:m, :m], S_hat[m:, m:], S_hat[:m, m:]
+    tau_max = float(min(-np.linalg.eigvalsh(S11).max(), -np.linalg.eigvalsh(S22).max()))
+    if tau_max <= 0:
+        raise LMIInfeasible("the certified set is empty at this lambda (S_11 or S_22 not < 0)")
+    tau = tau_rel * tau_max
+
+    def depth(Lh):
+        J = np.zeros((q, q))
+        J[:m, m:] = Lh
+        J[m:, :m] = Lh.T
+        return -np.linalg.eigvalsh(S_hat + J).max()
+
+    Lh = cp.Variable((m, r))
+    J = cp.bmat([[np.zeros((m, m)), Lh], [Lh.T, np.zeros((r, r))]])
+    Ltrue = to_true(Lh)
+    cons = []
+    t = None
+    if objective == "gain_bound":
+        if gain_bound is None:
+            raise ValueError("objective='gain_bound' needs gain_bound=")
+        t = cp.Variable()
+        cons.append(S_hat + J << -t * np.eye(q))
+        obj = cp.Maximize(t)
+    else:
+        cons.append(S_hat + J << -tau * np.eye(q))
+        if objective == "min_gain":
+            obj = cp.Minimize(cp.norm(Ltrue, "fro"))
+        elif objective == "nearest":
+            if target_hat is None:
+                raise ValueError("objective='nearest' needs target=")
+            obj = cp.Minimize(cp.norm(Ltrue - target_hat, "fro"))
+        else:
+            raise ValueError(f"unknown objective {objective!r}")
+    if gain_bound is not None:
+        cons.append(cp.sigma_max(Ltrue) <= gain_bound)
+    # exact shortcuts: L = 0 / L = target already certified
+    if objective == "min_gain" and depth(np.zeros((m, r))) >= tau:
+        return np.zeros((m, r)), dict(status="L = 0 is certified (exact)", tau=tau,
+                                      tau_max=tau_max, depth=depth(np.zeros((m, r))))
+    prob = cp.Problem(obj, cons)
+    try:
+        prob.solve(solver=solver)
+    except cp.error.SolverError as e:
+        raise LMIInfeasible(f"the gain SDP failed ({e})") from e
+    if prob.status not in ("optimal", "optimal_inaccurate") or Lh.value is None:
+        if gain_bound is not None:
+            raise LMIInfeasible(f"no certified gain with ||L||_2 <= {gain_bound:g} at this "
+                                f"lambda (SDP status {prob.status})")
+        raise LMIInfeasible(f"the gain SDP returned {prob.status}")
+    Lv = np.array(Lh.value)
+    # safeguard: move towards the deepest point -S_12 until strictly inside
+    need = tau if objective != "gain_bound" else 0.5 * max(float(t.value), 0.0)
+    if objective == "gain_bound" and float(t.value) <= 0:
+        raise LMIInfeasible(f"no certified gain with ||L||_2 <= {gain_bound:g} at this lambda")
+    gain_norm = lambda Lh: float(np.linalg.norm(to_true(Lh), 2))
+    Lv, blend = deepen_gain(Lv, -S12, depth, 0.5 * need, gain_norm, gain_bound)
+    return Lv, dict(status=prob.status, tau=tau, tau_max=tau_max, depth=depth(Lv), blend=blend)
+
+
+def deepen_gain(L, L_deep, depth, need, gain_norm=None, gain_bound=None,
+                blends=(1e-6, 1e-4, 1e-3, 1e-2, 0.1, 0.5, 1.0)):
+    """The SDP's safeguard: L itself if depth(L) >= need, else the first (1 - b) L + b L_deep of
+    `blends` that is (L_deep: the set's deepest point) and, with gain_bound, keeps gain_norm
+    within the bound (to the SDP's accuracy, 1e-6 relative, or L's own norm if that is larger).
+    Returns (gain, b); raises LMIInfeasible when no blend is both deep enough and within the
+    bound (an inaccurate SDP solution near a tight bound)."""
+    if depth(L) >= need:
+        return L, 0.0
+    limit = None if gain_bound is None else max(gain_bound * (1 + 1e-6), gain_norm(L))
+
+    def fits(Lb):
+        return limit is None or gain_norm(Lb) <= limit
+
+    for b in blends:
+        Lb = (1 - b) * L + b * L_deep
+        if depth(Lb) >= need and fits(Lb):
+            return Lb, b
+    raise LMIInfeasible(f"the gain SDP's solution is not certified deep enough (depth {depth(L):.3g} < {need:.3g})"
+                        + ("" if gain_bound is None else
+                           f" and moving it deeper breaks ||L||_2 <= {gain_bound:g}: loosen gain_bound or lambda"))
+
+
+def reduced_gain(test, objective="min_gain", target=None, gain_bound=None, tau_rel=1e-3):
+    """A certified gain (true units, m x r) from a feasible :class:`ReducedTest`."""
+    if not test.feasible:
+        raise LMIInfeasible(f"no gain certifies lambda = {test.lam:g}: {test.reason}")
+    scl = 1.0 / np.outer(test.sG, test.sF)
+    import cvxpy as cp
+
+    def to_true(Lh):
+        return cp.multiply(Lh, scl) if isinstance(Lh, cp.Expression) else Lh * scl
+    tgt = None if target is None else np.asarray(target, float)
+    if tgt is not None and tgt.shape != (test.m, test.r):
+        raise ValueError(f"target has shape {tgt.shape}, expected {(test.m, test.r)}")
+    if objective == "nearest" and tgt is not None:
+        Th = test.to_hat(tgt)
+        J = np.zeros((test.m + test.r,) * 2)
+        J[:test.m, test.m:] = Th
+        J[test.m:, :test.m] = Th.T
+        tau_max = float(min(-np.linalg.eigvalsh(test.S_hat[:test.m, :test.m]).max(),
+                            -np.linalg.eigvalsh(test.S_hat[test.m:, test.m:]).max()))
+        inside = -np.linalg.eigvalsh(test.S_hat + J).max() >= tau_rel * tau_max
+        if inside and (gain_bound is None or np.linalg.norm(tgt, 2) <= gain_bound):
+            return tgt.copy(), dict(status="the target is certified (exact)", tau_max=tau_max)
+    Lh, info = solve_gain_lmi(test.S_hat, test.m, test.r, to_true, objective, tgt, gain_bound,
+                              tau_rel)
+    return test.from_hat(Lh), info
+
+
+# ----------------------------------------------------------------------------------------------
+# The energy design (31): added damping only
+# ----------------------------------------------------------------------------------------------
+def energy_design(lin, Wv, theta=0.05, objective="min_gain", target_v=None, gain_bound=None,
+                  tau_rel=1e-3):
+    """Velocity gain L_v (m x r_v) with 2(1 - theta) D - (H^T L_v Wv^T + Wv L_v^T H) > 0.
+
+    This is all that eq. (31) can certify (see the module docstring): V' = -v^T (2D -
+    sym(H^T L_v Wv^T)) v <= -2 theta v^T D v, no rate, L_d = 0. Reduced exactly like (37):
+    Phi_e = -2(1 - theta) D < 0, N = [H^T, Wv], S_e = (N^T Phi_e^-1 N)^-1 < 0.
+    """
+    M, K, D, H = system_matrices(lin)
+    Phi_e = (-2.0 * (1.0 - theta)) * D
+    t = reduced_test_phi(Phi_e, H.T.toarray(), np.asarray(Wv, float), lam=0.0)
+    if not t.feasible:
+        raise LMIInfeasible(f"energy design: {t.reason} (is D positive definite?)")
+    return reduced_gain(t, objective, target_v, gain_bound, tau_rel)
+
+
+# ----------------------------------------------------------------------------------------------
+# The independent closed-loop check
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class ClosedLoopCheck:
+    ok: bool
+    lam: float
+    margin: float
+    method: str
+    details: dict
+
+
+def _pa_independent(lin, eps):
+    """P A assembled as P[:, v] M^-1 [-D, -K] + P[:, d] [I, 0] (M^-1 cancels: P[:, v] = c M)."""
+    M, K, D, H = system_matrices(lin)
+    n = M.shape[0]
+    I = sp.identity(n, format="csr")
+    Cv = sp.vstack([(1 + eps) * I, eps * I]) if eps else sp.vstack([I, sp.csr_matrix((n, n))])
+    Pd = sp.vstack([eps * M, (1 + eps) * K + eps * D]) if eps else sp.vstack(
+        [sp.csr_matrix((n, n)), K])
+    PA = Cv @ sp.hstack([-D, -K]) + Pd @ sp.hstack([I, sp.csr_matrix((n, n))])
+    PB = Cv @ H.T
+    return sp.csr_matrix(PA), sp.csc_matrix(PB)
+
+
+def _dense_closed_loop(lin, eps, L, W):
+    """Dense A_cl^T P + P A_cl and P, with A built from M^-1 explicitly (small n only)."""
+    M, K, D, H = (a.toarray() for a in system_matrices(lin))
+    n = M.shape[0]
+    Mi = np.linalg.inv(M)
+    A = np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]])
+    B = np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))])
+    Acl = A + B @ L @ W.T
+    P = lyapunov_matrix(lin, eps).toarray()
+    return Acl.T @ P + P @ Acl, P
+
+
+def check_extended(lin, W, L, eps, lam, margin, dense_max=800):
+    """Independent certificate of eq. (37): A_cl^T P + P A_cl + (lam + margin) P < 0.
+
+    The sparse part -(sym(P A) + (lam + margin) P) is assembled afresh from M, K, D (without the
+    formula used by the design), the feedback -(P B L W^T + W L^T B^T P) enters as a low-rank
+    term (rank <= 2 min(m, r)) and the definiteness is decided by :func:`pd_plus_lowrank`. For
+    2n <= dense_max it is cross-checked by a dense eigen-decomposition of A_cl^T P + P A_cl with
+    A formed from M^-1, and the exact closed-loop rate of V is reported.
+    """
+    W = np.asarray(W, float)
+    L = np.atleast_2d(np.asarray(L, float))
+    PA, PB = _pa_independent(lin, eps)
+    P = lyapunov_matrix(lin, eps)
+    lt = lam + margin
+    A0 = -(PA + PA.T + lt * P)
+    ok, det = pd_minus_feedback(A0, PB, W, L)
+    method = ("sparse LDL^T inertia of -(sym(P A) + (lambda+margin) P) (no pivoting, "
+              "backward-error-bounded shift) + bordered/Haynsworth low-rank update for the "
+              "feedback P B L W^T")
+    n2 = P.shape[0]
+    if n2 <= dense_max:
+        X, Pd = _dense_closed_loop(lin, eps, L, W)
+        X = 0.5 * (X + X.T)
+        # closed-loop rate of V: smallest eigenvalue of (-X, P)
+        rate = float(sla.eigh(-X, Pd, eigvals_only=True, subset_by_index=[0, 0])[0])
+        det["dense_closed_loop_rate"] = rate
+        det["dense_agrees"] = bool((rate > lt) == ok)
+        method += "; cross-checked by a dense eigen-decomposition (A from M^-1)"
+        if (rate > lt) != ok and abs(rate - lt) > 1e-6 * max(abs(lt), 1e-12):
+            ok = False
+            det["disagreement"] = True
+    return ClosedLoopCheck(bool(ok), float(lam), float(margin), method, det)
+
+
+def check_energy(lin, Wv, Lv, Ld, theta, dense_max=800):
+    """Independent certificate of eq. (31): L_d = 0 and 2(1 - theta) D - sym(H^T L_v Wv^T) > 0."""
+    M, K, D, H = system_matrices(lin)
+    Lv = np.atleast_2d(np.asarray(Lv, float))
+    Wv = np.asarray(Wv, float)
+    m, rv = Lv.shape
+    Ld_zero = bool(Ld is None or np.all(np.asarray(Ld) == 0))
+    A0 = 2.0 * (1.0 - theta) * D
+    ok, det = pd_minus_feedback(A0, sp.csc_matrix(H.T), Wv, Lv)
+    method = ("L_d == 0 exactly; sparse LDL^T of 2(1-theta) D + bordered/Haynsworth low-rank "
+              "update for the velocity feedback")
+    if D.shape[0] <= dense_max:
+        Xd = 2.0 * D.toarray() - (H.T @ Lv @ Wv.T + Wv @ Lv.T @ H).astype(float)
+        Xd = 0.5 * (Xd + Xd.T)
+        w = sla.eigh(Xd, 2.0 * D.toarray(), eigvals_only=True, subset_by_index=[0, 0])[0]
+        det["dense_damping_fraction"] = float(w)   # largest theta with X >= 2 theta D
+        method += "; cross-checked densely"
+    det["L_d_zero"] = Ld_zero
+    return ClosedLoopCheck(bool(ok and Ld_zero), 0.0, float(theta), method, det)
+
+
+# ----------------------------------------------------------------------------------------------
+# The direct full-size LMI (cvxpy; small models only)
+# ----------------------------------------------------------------------------------------------
+def _sdp_solver():
+    import cvxpy as cp
+    return "CVXOPT" if "CVXOPT" in cp.installed_solvers() else "SCS"
+
+
+def _solve(prob, solver, scs_eps=1e-7):
+    """Solve with CVXOPT (interior point) or SCS; a CVXOPT failure falls back to SCS."""
+    import cvxpy as cp
+    if solver == "CVXOPT":
+        try:
+            prob.solve(solver="CVXOPT", abstol=1e-9, reltol=1e-9, feastol=1e-9)
+            if prob.status in ("optimal", "optimal_inaccurate", "infeasible"):
+                return prob.status
+        except cp.error.SolverError:
+            pass
+        solver = "SCS"
+    if solver == "SCS":
+        prob.solve(solver="SCS", eps_abs=scs_eps, eps_rel=scs_eps, max_iters=200000)
+    else:
+        prob.solve(solver=solver)
+    return prob.status
+
+
+def _full_scaled(lin, W, eps):
+    P = lyapunov_matrix(lin, eps)
+    s = 1.0 / np.sqrt(P.diagonal())
+    S = sp.diags(s)
+    PA = (S @ sym_PA(lin, eps) @ S).toarray()
+    Ph = (S @ P @ S).toarray()
+    G = s[:, None] * input_matrix(lin, eps)
+    F = s[:, None] * np.asarray(W, float)
+    return PA, Ph, G, F
+
+
+def full_max_decay(lin, W, eps, solver=None, max_size=800):
+    """The direct LMI (37): maximise lambda s.t. sym(P A) + lambda P + G L W^T + W L^T G^T <= 0.
+
+    P fixed makes lambda enter linearly, so the largest rate is one SDP (2n x 2n constraint,
+    m r + 1 unknowns), solved in the congruence-scaled coordinates diag(P)^-1/2. Returns
+    (lambda, L, status). Small models only (2n <= max_size).
+    """
+    import cvxpy as cp
+    if 2 * system_matrices(lin)[0].shape[0] > max_size:
+        raise ValueError("the direct full-size LMI is for small models only; use method='reduced'")
+    PA, Ph, G, F = _full_scaled(lin, W, eps)
+    m, r = G.shape[1], F.shape[1]
+    L = cp.Variable((m, r))
+    lam = cp.Variable()
+    T = G @ L @ F.T
+    X = PA + lam * Ph + T + T.T
+    prob = cp.Problem(cp.Maximize(lam), [0.5 * (X + X.T) << 0])
+    solver = solver or _sdp_solver()
+    status = _solve(prob, solver)
+    if lam.value is None:
+        raise LMIInfeasible(f"the full-size SDP returned {status}")
+    return float(lam.value), np.array(L.value), status
+
+
+def full_feasible(lin, W, eps, lam, solver=None, max_size=800):
+    """Direct LMI feasibility at a fixed lambda: max t s.t. Phi(lam) + sym(G L W^T) <= -t P.
+
+    Returns (t, L): feasible (strictly) iff t > 0 (up to the solver's accuracy)."""
+    import cvxpy as cp
+    PA, Ph, G, F = _full_scaled(lin, W, eps)
+    m, r = G.shape[1], F.shape[1]
+    L = cp.Variable((m, r))
+    t = cp.Variable()
+    T = G @ L @ F.T
+    X = PA + lam * Ph + T + T.T + t * Ph
+    prob = cp.Problem(cp.Maximize(t), [0.5 * (X + X.T) << 0, t <= 1.0 + abs(lam)])
+    status = _solve(prob, solver or _sdp_solver())
+    if t.value is None:
+        raise LMIInfeasible(f"the full-size SDP returned {status}")
+    return float(t.value), np.array(L.value)
+
+
+def full_design(lin, W, eps, lam, objective="min_gain", target=None, gain_bound=None,
+                solver=None, slack=0.01):
+    """A gain from the direct LMI at lambda (2n x 2n constraint; small models only).
+
+    The constraint is Phi(lam (1 + slack)) + sym(G L W^T) <= 0 (a small lambda-slack keeps the
+    solution strictly inside at lam). Objectives as in :func:`solve_gain_lmi`."""
+    import cvxpy as cp
+    PA, Ph, G, F = _full_scaled(lin, W, eps)
+    m, r = G.shape[1], F.shape[1]
+    L = cp.Variable((m, r))
+    T = G @ L @ F.T
+    lt = lam + slack * abs(lam) if lam else slack
+    X = PA + lt * Ph + T + T.T
+    # X << 0, or X << -t Ph for the most robust gain
+    L_val, status = _solve_gain_sdp(L, -0.5 * (X + X.T), Ph, objective, target, gain_bound, solver,
+                                    f"the full-size SDP at lambda = {lam:g}")
+    return L_val, dict(status=status, solver=solver or _sdp_solver())
+
+
+def _solve_gain_sdp(L, Y, Pnorm, objective, target, gain_bound, solver, what):
+    """Solve over gains L with the LMI Y(L) >> 0 (or Y >> t Pnorm, t maximised, for objective
+    'gain_bound'): the smallest ||L||_F or the nearest `target`, optionally ||L||_2 <= gain_bound."""
+    import cvxpy as cp
+    cons = []
+    if objective == "gain_bound":
+        if gain_bound is None:
+            raise ValueError("objective='gain_bound' needs gain_bound=")
+        t = cp.Variable()
+        cons.append(Y >> t * Pnorm)
+        obj = cp.Maximize(t)
+    else:
+        cons.append(Y >> 0)
+        if objective == "min_gain":
+            obj = cp.Minimize(cp.norm(L, "fro"))
+        elif objective == "nearest":
+            if target is None:
+                raise ValueError("objective='nearest' needs target=")
+            obj = cp.Minimize(cp.norm(L - np.asarray(target, float), "fro"))
+        else:
+            raise ValueError(f"unknown objective {objective!r}")
+    if gain_bound is not None:
+        cons.append(cp.sigma_max(L) <= gain_bound)
+    status = _solve(cp.Problem(obj, cons), solver or _sdp_solver())
+    if L.value is None or status not in ("optimal", "optimal_inaccurate"):
+        raise LMIInfeasible(f"{what} returned {status}")
+    return np.array(L.value), status
+
+
+def full_energy_design(lin, Wv, theta=0.05, objective="min_gain", target_v=None, gain_bound=None,
+                       solver=None):
+    """The energy design as a direct n x n LMI (small models only; cross-check of
+    :func:`energy_design`): 2(1 - theta) D - sym(H^T L_v Wv^T) >= 0 with an objective."""
+    import cvxpy as cp
+    M, K, D, H = system_matrices(lin)
+    s = 1.0 / np.sqrt(D.diagonal())
+    Dh = (sp.diags(s) @ D @ sp.diags(s)).toarray()
+    Gh = s[:, None] * H.T.toarray()
+    Fh = s[:, None] * np.asarray(Wv, float)
+    m, rv = Gh.shape[1], Fh.shape[1]
+    L = cp.Variable((m, rv))
+    T = Gh @ L @ Fh.T
+    X = 2.0 * (1.0 - theta) * Dh - T - T.T
+    L_val, status = _solve_gain_sdp(L, 0.5 * (X + X.T), Dh, objective, target_v, gain_bound, solver,
+                                    "the full-size energy LMI")
+    return L_val, dict(status=status)

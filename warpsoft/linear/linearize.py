@@ -1,0 +1,66 @@
+"""Linearisation of a soft robot around a static equilibrium (paper eq. 4-9).
+
+At q0 (eq. 2, under gravity and tensions u0):
+    M dv/dt = -K d - D v + H^T (u - u0),  d = q - q0        (eq. 7)
+with, over the free DOFs (node-major, 3 * node + axis):
+    K = -d(f_el + P + H(q)^T u0)/dq at q0 = K_tan(q0) + sum_c u0_c d^2 l_c/dq^2
+        (the exact corotated tangent; a constant-tension cable is conservative
+        with potential u l(q), hence the cable term);
+    D = -d(damping force)/dv at (q0, 0) = a M + b K_co(q0), Rayleigh with the
+        SPD corotated stiffness that the time step uses;
+    H = -dl/dq at q0 (m x n; the force is H^T u).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from warpsoft.sim import forces as fem
+from warpsoft.linear.equilibrium import Equilibrium, total_tangent
+from warpsoft.errors import ModelError
+from warpsoft.linear.linear_model import LinearModel
+
+
+def default_output_nodes(robot) -> np.ndarray:
+    """The node farthest from the fixed nodes' centroid (a robot's 'tip')."""
+    X = robot.mesh.nodes
+    c = X[robot.fixed_mask].mean(axis=0) if robot.fixed_mask.any() else X.mean(axis=0)
+    return np.array([int(np.argmax(np.linalg.norm(X - c, axis=1)))])
+
+
+def linearize(robot, u0=None, *, equilibrium: Equilibrium | None = None, output_nodes=None, **equilibrium_options):
+    """Linear model of `robot` at its static equilibrium under tensions u0 [N].
+
+    Args:
+        u0: (m,) tensions at the equilibrium (default zero).
+        equilibrium: a solved `Equilibrium` to reuse (its u0 must match).
+        output_nodes: nodes whose displacements form the output y = C x
+            (default: the node farthest from the fixed region).
+        **equilibrium_options: passed to `robot.equilibrium`.
+    Returns a `LinearModel` (M, K, D, H as scipy CSR over the free DOFs).
+    """
+    robot.freeze()
+    if not robot.fixed_mask.any():
+        raise ModelError("linearize: no node is fixed, so K is singular (rigid motions); fix the base first "
+                         "(robot.fix_box or robot.fix_nodes)")
+    u0 = np.zeros(robot.num_cables) if u0 is None else robot.check_tensions(u0, "linearize u0")
+    if equilibrium is None:
+        equilibrium = robot.equilibrium(u0, **equilibrium_options)
+    elif not np.allclose(equilibrium.u0, u0):
+        raise ModelError(f"linearize: the given equilibrium is for u0 = {equilibrium.u0.tolist()}, not {u0.tolist()}")
+    q0 = equilibrium.positions
+    model = robot.host_model()
+    free = robot.free_dofs
+    K = total_tangent(robot, q0, u0, "tangent")[free][:, free]
+    asym = abs(K - K.T).max() / max(abs(K).max(), 1e-300)
+    K = ((K + K.T) * 0.5).tocsr()
+    Kco = fem.corotated_stiffness(model, q0).tocsr()[free][:, free]
+    M = fem.mass_matrix(model).tocsr()[free][:, free]
+    D = (robot.rayleigh_mass * M + robot.rayleigh_stiffness * Kco).tocsr()
+    H = sp.csr_matrix(robot.actuation_matrix(q0)[:, free])
+    if output_nodes is None:
+        output_nodes = default_output_nodes(robot)
+    info = dict(equilibrium_iterations=equilibrium.iterations, equilibrium_residual=equilibrium.residual,
+                tangent_asymmetry=float(asym), rayleigh_mass=robot.rayleigh_mass,
+                rayleigh_stiffness=robot.rayleigh_stiffness, cable_names=[c.name for c in robot.cables])
+    return LinearModel(M, K, D, H, free, q0, u0, num_nodes=robot.num_nodes, output_nodes=output_nodes, info=info)

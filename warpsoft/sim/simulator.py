@@ -1,0 +1,301 @@
+"""`Simulator`: the friendly front of a robot's Model, State, Control and solver."""
+from __future__ import annotations
+
+import functools
+import logging
+import time as _time
+
+import numpy as np
+import warp as wp
+
+from warpsoft.errors import ModelError, SimulationError
+from warpsoft.solvers.implicit_euler import ImplicitEuler
+from warpsoft.sim.trajectory import Trajectory
+
+log = logging.getLogger("warpsoft")
+
+
+class Simulator:
+    """Simulate a `SoftRobot` with implicit Euler on a Warp device.
+
+    Args:
+        robot: the SoftRobot (frozen by this call).
+        dt: time step [s] (> 0).
+        device: "cpu" or "cuda:0" (any Warp device).
+        dtype: "float64" (default; linearisation and control need it) or "float32".
+        pull_only: clamp negative cable tensions at 0 (cables only pull); by
+            default they are allowed (the paper's idealisation) and counted.
+        initial_positions, initial_velocities: (N, 3) [m], [m/s]; default rest, 0.
+        linear_solver: the implicit step's linear solver: an object of warpsoft.solvers
+            (LaggedLU(), Direct(), ScipyCG(), FusedCG(...), WarpCG(...)) or its name ("auto",
+            default: LaggedLU on the cpu device, FusedCG on CUDA); docs/solvers.md.
+        newton_iterations, max_speed, assembly: of `ImplicitEuler` (1 linearised solve per step
+            as SOFA; a node faster than max_speed [m/s] means the step ran away; the experimental
+            assembly object).
+        graph: capture each step (assembly, preconditioned CG with a device-side
+            stopping test, cable forces, an explicit controller's kernels) once as a graph
+            and replay it, so a step makes no host synchronisation. None (default): on CUDA
+            devices that support conditional graph nodes (CUDA 12.4+ driver) with a device
+            linear solver. True on the cpu device uses Warp's experimental CPU graph capture.
+            A controller's implicit (Woodbury) treatment is captured too.
+    """
+
+    def __init__(self, robot, dt=0.01, device="cpu", dtype="float64", *, linear_solver="auto", newton_iterations=1,
+                 max_speed=1.0e3, assembly=None, pull_only=False, initial_positions=None, initial_velocities=None,
+                 graph=None):
+        if not (np.isfinite(dt) and dt > 0):
+            raise ModelError(f"Simulator: dt must be a positive time step in seconds; got {dt!r}")
+        self.robot = robot.freeze()
+        self.dt = float(dt)
+        self.pull_only = bool(pull_only)
+        self.model = robot.model(device, dtype)
+        self.control = self.model.control()
+        self._states = [self.model.state(), self.model.state()]
+        self._assigned_u = None  # the host tensions last copied to the device
+        self._solver_options = dict(linear_solver=linear_solver, newton_iterations=newton_iterations,
+                                    max_speed=max_speed, assembly=assembly)
+        self._make_solver(graph)
+        self.reset(initial_positions, initial_velocities)
+
+    def _make_solver(self, graph):
+        self.solver = ImplicitEuler(self.model, **self._solver_options)
+        dev = self.model.device
+        warp_cg = self.solver.on_device
+        conditional = dev.is_cpu or wp.is_conditional_graph_supported()
+        if graph and not (warp_cg and conditional):
+            raise ModelError(
+                f"graph=True needs a device linear solver (FusedCG, WarpCG) and, on CUDA, conditional graph nodes (CUDA 12.4+ "
+                f"driver); got solver {self.solver.linear_solver!r} on {dev}"
+                + ("" if conditional else " without conditional graph support")
+            )
+        self.graph = (dev.is_cuda and warp_cg and conditional) if graph is None else bool(graph)
+        self._graphs = {}  # (input state index, feedback) -> captured step
+        self._loaded = False  # Warp modules of the device-side step loaded (a first uncaptured step ran)
+        self._graph_option = graph
+
+    def configure_solver(self, linear_solver=None, **options):
+        """Change the implicit solver (`linear_solver`, and newton_iterations, max_speed, assembly
+        as the constructor takes them) keeping the state and the clock: the solver, its
+        preconditioner and the captured step graphs are made anew. Returns self."""
+        unknown = sorted(set(options) - {"newton_iterations", "max_speed", "assembly"})
+        if unknown:
+            raise ModelError(f"configure_solver takes linear_solver, newton_iterations, max_speed and assembly; got "
+                             f"{unknown}")
+        if linear_solver is not None:
+            options["linear_solver"] = linear_solver
+        self._solver_options.update(options)
+        self._make_solver(self._graph_option)
+        self.solver.reset_counter(self.steps)
+        return self
+
+    @property
+    def device(self):
+        return self.model.device
+
+    @property
+    def state(self):
+        return self._states[0]
+
+    def reset(self, positions=None, velocities=None, time=0.0):
+        """Set the state (default: rest shape at rest) and the clock [s]."""
+        N = self.robot.num_nodes
+        for name, a in (("positions", positions), ("velocities", velocities)):
+            if a is not None and np.asarray(a).shape != (N, 3):
+                raise ModelError(f"Simulator.reset: {name} must have shape ({N}, 3); got {np.asarray(a).shape}")
+        q = self.robot.mesh.nodes if positions is None else positions
+        v = np.zeros((N, 3)) if velocities is None else velocities
+        self._states[0].q.assign(np.asarray(q, dtype=self.model.np_dtype))
+        self._states[0].v.assign(np.asarray(v, dtype=self.model.np_dtype))
+        self.time = float(time)
+        self.steps = 0
+        self.solver.reset_counter(0)
+        self.solver.reset_history()
+
+    def positions(self) -> np.ndarray:
+        return self.state.q.numpy().astype(np.float64)
+
+    def velocities(self) -> np.ndarray:
+        return self.state.v.numpy().astype(np.float64)
+
+    # ------------------------------------------------------------------ steps
+    def _tension_source(self, tensions):
+        """Normalise `tensions` into (host_fn or None, device feedback or None)."""
+        m = self.robot.num_cables
+        if tensions is None:
+            u = np.zeros(m)
+            return (lambda t, s: u), None
+        if hasattr(tensions, "feedback_for"):
+            return None, tensions.feedback_for(self)
+        if hasattr(tensions, "update_tensions"):  # a device feedback (warpsoft.control.feedback.StateFeedback)
+            if getattr(tensions, "sim", self) is not self:
+                raise ModelError("this StateFeedback was built for another Simulator")
+            return None, tensions
+        if callable(tensions):
+            return tensions, None
+        u = self.robot.check_tensions(tensions, "Simulator tensions")
+        return (lambda t, s: u), None
+
+    def _host_tensions(self, fn):
+        view = _StateView(self)
+        try:
+            u = fn(self.time, view)
+        except Exception as exc:
+            raise ModelError(f"the tensions callback failed at t = {self.time:.4g} s: {exc}") from exc
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.robot.num_cables,) or not np.all(np.isfinite(u)):
+            raise ModelError(
+                f"the tensions callback returned {u.tolist() if u.size < 20 else u.shape} at t = {self.time:.4g} s; "
+                f"it must return {self.robot.num_cables} finite tension(s) [N]"
+            )
+        return u
+
+    def step(self, tensions=None, feedback=None):
+        """One implicit step of dt under `tensions` (m,) [N] (host) or a device `feedback`."""
+        if feedback is None:
+            u = np.zeros(self.robot.num_cables) if tensions is None else self.robot.check_tensions(tensions)
+            if self.pull_only:
+                u = np.maximum(u, 0.0)
+            # a host-to-device copy waits for the device: skip it while the tensions stay the same
+            if self.robot.num_cables and not np.array_equal(u, self._assigned_u):
+                self.control.tensions.assign(u.astype(self.model.np_dtype))
+                self._assigned_u = u.copy()
+        else:
+            self._assigned_u = None  # the feedback writes the tensions on the device
+        s_in, s_out = self._states
+        if self.graph:
+            self._graph_step(s_in, s_out, feedback)
+        else:
+            self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback)
+        self._states.reverse()
+        self.steps += 1
+        self.time += self.dt
+        if self.model.device.is_cpu:
+            self._check()
+
+    def _graph_step(self, s_in, s_out, feedback):
+        """Replay the captured step s_in -> s_out (capturing it the first time).
+
+        The first device-side step runs uncaptured, so that every Warp module is loaded
+        before a capture; the two directions of the state swap are captured separately."""
+        if not self._loaded:
+            self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback, device_side=True)
+            self._loaded = True
+            return
+        key = (id(s_in), id(feedback))
+        entry = self._graphs.get(key)
+        if entry is None or entry[1] is not feedback:
+            self.solver.prepare(self.dt)
+            with wp.ScopedCapture(device=self.model.device) as capture:
+                self.solver.step(s_in, s_out, self.control, self.dt, feedback=feedback, device_side=True)
+            entry = self._graphs[key] = (capture.graph, feedback)
+        wp.capture_launch(entry[0])
+
+    def _check(self):
+        bad = self.solver.failed_step()
+        if bad is not None:
+            raise SimulationError(
+                f"the simulation diverged at step {bad} (t = {(bad + 1) * self.dt:.4g} s): a velocity became NaN or "
+                f"exceeded max_speed = {self.solver.max_speed:g} m/s; reduce dt, tighten the solve tolerance, "
+                "or check the loads and the controller"
+            )
+
+    def run(self, duration, tensions=None, *, record_every=1, progress=False, reset=False) -> Trajectory:
+        """Simulate for `duration` [s] from the current state.
+
+        `tensions`: None (zero), an (m,) array [N], a callable
+        `tensions(t, state) -> (m,)` (state has .positions, .velocities, .time),
+        or a controller (an object with `feedback_for(simulator)`, run as a
+        per-step device kernel). Returns a `Trajectory` sampled every
+        `record_every` steps (the first sample is the initial state). On CUDA each
+        sample reads the state back and so waits for the device: for speed, record
+        every k steps and give constant tensions or a controller rather than a
+        callback (which reads the state whenever it asks for positions or velocities).
+        """
+        if not (np.isfinite(duration) and duration > 0):
+            raise ModelError(f"Simulator.run: duration must be > 0 s; got {duration!r}")
+        if reset:
+            self.reset()
+        n_steps = int(round(duration / self.dt))
+        fn, feedback = self._tension_source(tensions)
+        m = self.robot.num_cables
+        times, qs, vs, us = [], [], [], []
+        counts = dict(negative_tension_steps=0, clamped_steps=0)
+        if feedback is not None:
+            feedback.reset_counters()
+
+        def current_u():
+            if feedback is not None:
+                return feedback.last_tensions()
+            return self.control.tensions.numpy()[:m].astype(np.float64)
+
+        def record(u):
+            times.append(self.time)
+            qs.append(self.positions())
+            vs.append(self.velocities())
+            us.append(np.asarray(u, dtype=np.float64).copy())
+
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_steps, desc="simulating", unit="step", leave=False)
+        t0 = _time.perf_counter()
+        its0, unconv0 = self.solver.total_iterations, self.solver.unconverged_solves
+        # exactly one of fn (host tensions) and feedback (device kernel) is set
+        u_first = self._host_tensions(fn) if fn is not None else feedback.initial_tensions(self)
+        record(u_first)
+        for i in range(n_steps):
+            if fn is not None:
+                u = u_first if i == 0 else self._host_tensions(fn)
+                if np.any(u < 0):
+                    counts["negative_tension_steps"] += 1
+                    if self.pull_only:
+                        counts["clamped_steps"] += 1
+                self.step(u)
+            else:
+                self.step(feedback=feedback)
+            if (i + 1) % record_every == 0 or i + 1 == n_steps:
+                if not self.model.device.is_cpu:
+                    self._check()
+                record(current_u())
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        wp.synchronize_device(self.model.device)
+        self._check()
+        wall = _time.perf_counter() - t0
+        unconverged = self.solver.unconverged_solves - unconv0
+        if unconverged and self.solver.on_device:
+            log.warning("%d linear solve(s) of this run stopped at max_iterations = %d above tol = %.1e",
+                        unconverged, self.solver.max_iterations, self.solver.tol)
+        info = dict(steps=n_steps, wall_time_s=wall, device=str(self.model.device), dtype=self.model.dtype,
+                    linear_solver=self.solver.linear_solver, solve_tolerance=self.solver.tol,
+                    linear_iterations=self.solver.total_iterations - its0, pull_only=self.pull_only,
+                    unconverged_solves=self.solver.unconverged_solves, **counts)
+        if feedback is not None:
+            info.update(feedback.counters())
+        rb = self.robot
+        cable_paths = [np.stack([cab.positions(q) for q in qs]) for cab in rb.cables]
+        return Trajectory(times=np.array(times), positions=np.stack(qs), velocities=np.stack(vs),
+                          tensions=np.stack(us).reshape(len(times), m), surface=rb.mesh.surface_triangles(),
+                          fixed_nodes=rb.fixed_nodes, cable_paths=cable_paths,
+                          cable_names=[c.name for c in rb.cables], dt=self.dt, info=info)
+
+
+class _StateView:
+    """What a tensions callback sees: time [s], step, and positions [m] / velocities [m/s] (N, 3),
+    read from the device only when the callback asks for them (a read waits for the device)."""
+
+    def __init__(self, sim):
+        self._sim = sim
+        self.time = sim.time
+        self.step = sim.steps
+
+    @functools.cached_property
+    def positions(self):
+        return self._sim.positions()
+
+    @functools.cached_property
+    def velocities(self):
+        return self._sim.velocities()

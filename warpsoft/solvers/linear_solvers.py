@@ -1,0 +1,459 @@
+"""The linear solvers of the implicit step, A dv = rhs, as option objects (Newton style).
+
+Each class is first a set of options with a short signature; `ImplicitEuler` binds it
+(`bind(integrator)`: a copy with the solver's scratch, made once) and calls it every step.
+
+On the CPU (the Warp-assembled BSR matrix handed to scipy zero-copy):
+- `LaggedLU` (the CPU default): CG preconditioned by the sparse LU of an earlier step's matrix,
+  refactored when CG needs more than `refactor_iterations` iterations. The matrix changes only
+  through the element rotations, so the lagged factor is a strong preconditioner and the step
+  pays a factorisation only now and then; the result is converged to `tol` like any CG solve.
+- `Direct`: a fresh sparse LU every solve (exact).
+- `ScipyCG`: CG with a block-Jacobi preconditioner.
+
+On a Warp device (the whole step stays there, so it can be captured in a CUDA graph):
+- `FusedCG` (the CUDA default): preconditioned CG in three kernel launches per iteration
+  (warpsoft.solvers.fused_cg), with a device-side stopping test;
+- `WarpCG`: warp.optim.linear's CG with the same preconditioners.
+
+Soft robots make the step matrix stiffness-dominated (about 1700 block-Jacobi CG iterations per
+step on the SoftRobots trunk at h = 0.01 s and a relative tolerance of 1e-8), which is why the CPU
+default leans on a factorisation and the device one on a rotation-corrected dense inverse
+(warpsoft.solvers.preconditioners). docs/solvers.md lists every option with its measured effect.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import scipy.sparse.linalg as spla
+import warp as wp
+import warp.sparse as wsp
+
+from warpsoft.errors import ModelError
+from warpsoft.kernels.preconditioner_products import count_solve
+from warpsoft.solvers.initial_guess import as_guess
+from warpsoft.solvers.preconditioners import as_preconditioner
+
+
+@runtime_checkable
+class LinearSolver(Protocol):
+    """What ImplicitEuler needs of a linear solver.
+
+    `name` (str), `on_device` (the solve runs on the Warp device, without host synchronisation
+    when asked: capturable), `guess` (where an iterative solve starts: a name of
+    warpsoft.solvers.initial_guess.INITIAL_GUESSES, a ProjectionGuess, or None for solvers that
+    take none); `bind(integrator)` returns a copy bound to one ImplicitEuler; a bound solver has
+    `prepare(h)`, `solve(device_side=False, b=None, x=None) -> iterations` (A dv = rhs into the
+    integrator's dv) and, on the CPU, `solve_many(rhs_list) -> (solutions, iterations)`.
+    """
+
+    name: str
+    on_device: bool
+
+    def bind(self, integrator) -> "LinearSolver": ...
+
+    def solve(self, device_side: bool = False, b=None, x=None) -> int: ...
+
+
+class _Solver:
+    """Shared plumbing: options, binding, and the counters the integrator reports."""
+
+    name = "?"
+    on_device = False
+    guess = None  # the direct solves overwrite dv without reading it: no guess to make
+    tol = None
+    max_iterations = None
+
+    def bind(self, integrator):
+        """A copy of these options bound to `integrator` (an ImplicitEuler), its scratch made."""
+        bound = copy.copy(self)
+        bound.integrator = integrator
+        if bound.tol is None and hasattr(type(self), "default_tol"):
+            bound.tol = 1e-8 if integrator.model.dtype == "float64" else 1e-5
+        bound._setup()
+        return bound
+
+    def _setup(self):
+        pass
+
+    def prepare(self, h):
+        """Build what a step of h [s] needs (no-op on the host)."""
+
+    def solve_many(self, rhs_list):
+        raise ModelError(f"{self.name}: solve_many solves on the host; use a scipy solver on the cpu device")
+
+    def _check_cpu(self):
+        if not self.integrator.model.device.is_cpu:
+            raise ModelError(f"linear_solver {self.name!r} needs the cpu device; use WarpCG() or FusedCG() on "
+                             f"{self.integrator.model.device}")
+
+    def __repr__(self):
+        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.options().items())})"
+
+    def options(self):
+        return {}
+
+
+def _check_tol(tol, max_iterations):
+    if tol is not None and not (np.isfinite(tol) and 0 < tol < 1):
+        raise ModelError(f"tol must be a relative residual in (0, 1); got {tol!r}")
+    if max_iterations is not None and int(max_iterations) < 1:
+        raise ModelError(f"max_iterations must be >= 1; got {max_iterations!r}")
+
+
+class _HostSolver(_Solver):
+    """The scipy solvers: the step matrix on the host, float64."""
+
+    def _setup(self):
+        self._check_cpu()
+        self.factorizations = 0
+        self._lu = None
+
+    def factor(self, A):
+        """A fresh sparse LU of A (counted in `factorizations`)."""
+        self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                             options=dict(SymmetricMode=True))
+        self.factorizations += 1
+        return self._lu
+
+    def solve(self, device_side=False, b=None, x=None):
+        if device_side or b is not None or x is not None:
+            raise ModelError(f"{self.name} solves on the host: no device-side solve")
+        integ = self.integrator
+        xs, its = self.solve_many([integ.rhs.numpy().ravel().astype(np.float64)],
+                                  x0=integ.dv.numpy().ravel().astype(np.float64))
+        integ.dv.assign(xs[0].reshape(-1, 3).astype(integ.model.np_dtype))
+        return its
+
+
+class Direct(_HostSolver):
+    """A fresh sparse LU (SuperLU, minimum-degree ordering) of every step's matrix: exact, no
+    tolerance; the reference the other solvers are tested against."""
+
+    name = "scipy-direct"
+
+    def solve_many(self, rhs_list, x0=None):
+        """Solutions of A x = b for each host vector b, by one fresh factorisation (0 iterations)."""
+        lu = self.factor(self.integrator.step_matrix())
+        return list(lu.solve(np.column_stack(rhs_list)).T), 0
+
+
+class LaggedLU(_HostSolver):
+    """CG preconditioned by the sparse LU of an earlier step's matrix (the CPU default).
+
+    Args:
+        refactor_iterations: refactor (and solve exactly) when CG needs more iterations than this.
+        tol: relative residual tolerance of the CG solve (default 1e-8 in float64, 1e-5 in float32).
+    """
+
+    name = "scipy-lagged-lu"
+    default_tol = True
+
+    def __init__(self, refactor_iterations=20, tol=None):
+        if int(refactor_iterations) < 1:
+            raise ModelError(f"refactor_iterations must be >= 1; got {refactor_iterations!r}")
+        _check_tol(tol, None)
+        self.refactor_iterations, self.tol = int(refactor_iterations), tol
+
+    def options(self):
+        return dict(refactor_iterations=self.refactor_iterations, tol=self.tol)
+
+    def solve_many(self, rhs_list, x0=None, fresh=None):
+        """Solutions of A x = b for each host vector b and the CG iterations they took. With more
+        than one right-hand side (`fresh` None) or `fresh=True`, one fresh factorisation solves
+        them all directly (0 iterations): cheaper than m lagged CG solves."""
+        integ = self.integrator
+        A = integ.step_matrix()
+        fresh = len(rhs_list) > 1 if fresh is None else fresh
+        if fresh or self._lu is None:
+            lu = self.factor(A)
+            return list(lu.solve(np.column_stack(rhs_list)).T), 0
+        P = spla.LinearOperator(A.shape, matvec=self._lu.solve, dtype=np.float64)
+        xs, its = [], 0
+        for b in rhs_list:
+            if integ.model.batch_dof_offsets is not None:
+                x, k, ok = batched_pcg(A.tocsr(), b, self._lu.solve, integ.model.batch_dof_offsets, self.tol,
+                                       self.refactor_iterations)
+                its += k
+                info = 0 if ok else 1
+            else:
+                count = [0]
+                x, info = spla.cg(A, b, rtol=self.tol, atol=0.0, maxiter=self.refactor_iterations, M=P,
+                                  callback=lambda _: count.__setitem__(0, count[0] + 1))
+                its += count[0]
+            if info != 0:  # the lagged factor is too old: refactor, solve exactly
+                x = self.factor(A).solve(b)
+            xs.append(x)
+        return xs, its
+
+
+class ScipyCG(_HostSolver):
+    """scipy's CG with a block-Jacobi preconditioner (the 3x3 diagonal blocks).
+
+    Args:
+        tol: relative residual tolerance (default 1e-8 in float64, 1e-5 in float32).
+        max_iterations: iteration cap of one solve.
+        guess: where each solve starts (warpsoft.solvers.initial_guess; "auto": the projection in
+            float64, the linear extrapolation in float32).
+    """
+
+    name = "scipy-cg"
+    default_tol = True
+
+    def __init__(self, tol=None, max_iterations=20000, guess="auto"):
+        _check_tol(tol, max_iterations)
+        self.tol, self.max_iterations, self.guess = tol, int(max_iterations), as_guess(guess)
+
+    def options(self):
+        return dict(tol=self.tol, max_iterations=self.max_iterations, guess=self.guess)
+
+    def solve_many(self, rhs_list, x0=None):
+        integ = self.integrator
+        A = integ.step_matrix()
+        inv = np.linalg.inv(A.data[integ.model.diagonal_blocks_np])
+        P = spla.LinearOperator(A.shape, matvec=lambda v: np.einsum("nij,nj->ni", inv, v.reshape(-1, 3)).ravel(),
+                                dtype=np.float64)
+        count = [0]
+
+        def cb(_):
+            count[0] += 1
+
+        xs = []
+        for b in rhs_list:
+            if not np.any(b):
+                xs.append(np.zeros_like(b))
+                continue
+            x, info = spla.cg(A, b, x0=x0 if len(rhs_list) == 1 else None, rtol=self.tol, atol=0.0,
+                              maxiter=self.max_iterations, M=P, callback=cb)
+            if info != 0:
+                integ.record_unconverged(count[0], np.linalg.norm(A @ x - b) / np.linalg.norm(b), self.tol)
+            xs.append(x)
+        return xs, count[0]
+
+
+class _DeviceCG(_Solver):
+    """Options shared by the device CG solvers."""
+
+    on_device = True
+    default_tol = True
+
+    def __init__(self, preconditioner="auto", tol=None, max_iterations=20000, guess="auto"):
+        _check_tol(tol, max_iterations)
+        self.preconditioner = as_preconditioner(preconditioner)
+        self.tol, self.max_iterations, self.guess = tol, int(max_iterations), as_guess(guess)
+
+    def options(self):
+        return dict(preconditioner=self.preconditioner, tol=self.tol, max_iterations=self.max_iterations,
+                    guess=self.guess)
+
+    def _setup(self):
+        self.spec = self.preconditioner  # the options; `preconditioner` becomes the bound one in prepare
+        self.preconditioner = None
+        self._reset()
+
+    def prepare(self, h):
+        """Build the preconditioner for steps of h [s] (from the rest-shape matrix; synchronises),
+        a no-op once done for this h."""
+        p = self.preconditioner
+        if p is not None and getattr(p, "h", h) == h:
+            return
+        self.preconditioner = None  # not refreshed by the rest-shape assembly the new one makes
+        self.integrator.preconditioner = None
+        self.preconditioner = self.spec.build(self.integrator, h)
+        self.integrator.preconditioner = self.preconditioner
+        self._reset()
+
+    def _reset(self):
+        pass
+
+    def _ready(self):
+        if self.preconditioner is None:
+            raise ModelError(f"ImplicitEuler.prepare(h) must run before a {self.name} solve")
+
+
+class WarpCG(_DeviceCG):
+    """warp.optim.linear's preconditioned CG on the Warp device.
+
+    Args:
+        preconditioner: "auto" (AutoPreconditioner: the rotated rest inverse up to 12000 DOFs
+            per robot, block Jacobi above), "block-jacobi", "rotated-rest-inverse" or a
+            preconditioner object (warpsoft.solvers.preconditioners).
+        tol: relative residual tolerance, per robot of a batch (default 1e-8 in float64, 1e-5 in
+            float32).
+        max_iterations: iteration cap of one solve.
+        guess: where each solve starts (warpsoft.solvers.initial_guess).
+    """
+
+    name = "warp-cg"
+
+    def _reset(self):
+        self._cg = {}  # check_every -> warp.optim.linear.CG functor
+        self._batched_op = None
+
+    def _functor(self, check_every):
+        """The CG solver state of warp.optim.linear, allocated once per check_every."""
+        cg = self._cg.get(check_every)
+        if cg is None:
+            import warp.optim.linear as wla
+
+            integ = self.integrator
+            cg = self._cg[check_every] = wla.cg(
+                self._operator(), integ.rhs, integ.dv, tol=self.tol, atol=0.0, maxiter=self.max_iterations,
+                M=self.preconditioner.operator, check_every=check_every, run=False)
+        return cg
+
+    def _operator(self):
+        """The step matrix for warp.optim.linear: the BSR itself, or, for a batch of robots, an
+        operator with per-robot CG scalars (batch_offsets) so the robots do not couple."""
+        integ = self.integrator
+        m = integ.model
+        if m.batch_dof_offsets is None:
+            return integ.A
+        if self._batched_op is None:
+            import warp.optim.linear as wla
+
+            A = integ.A
+
+            def matvec(x, y, z, alpha, beta):
+                if z.ptr != y.ptr:
+                    wp.copy(z, y)
+                wsp.bsr_mv(A, x, z, alpha=alpha, beta=beta)
+
+            offs = m.batch_dof_offsets
+            self._batched_op = wla.LinearOperator(
+                (3 * m.num_nodes, 3 * m.num_nodes), m.scalar, m.device, matvec,
+                batch_offsets=wp.array(offs.astype(np.int32), dtype=wp.int32, device=m.device),
+                max_batch_length=int(np.diff(offs).max()))
+        return self._batched_op
+
+    def solve(self, device_side=False, b=None, x=None):
+        self._ready()
+        integ = self.integrator
+        if device_side:
+            its, r_sq, atol_sq = self._functor(0)(b=b, x=x)
+            wp.launch(count_solve, atol_sq.shape[0], device=integ.model.device,
+                      inputs=[its, r_sq, atol_sq, integ.device_counts])
+            return 0
+        its, res, tol = self._functor(10)()
+        if float(res) > float(tol):
+            integ.record_unconverged(int(its), float(res) / max(float(tol), 1e-300) * self.tol, self.tol)
+        return int(its)
+
+
+class FusedCG(_DeviceCG):
+    """Preconditioned CG in three kernel launches per iteration (warpsoft.solvers.fused_cg), the
+    CUDA default.
+
+    Args:
+        preconditioner, tol, max_iterations, guess: as WarpCG's.
+        unroll: CG iterations per test of the device loop's condition (2: the fastest of 1, 2, 4
+            for the 1577-node trunk on an H100, BENCHMARKS.md).
+        matvec: the matrix product, "rows" (a thread per node) or "blocks" (a thread per nonzero
+            3x3 block: for meshes too small to fill the GPU).
+        block_dim: CUDA threads per block of the per-node kernels.
+    """
+
+    name = "fused-cg"
+    matvecs = ("rows", "blocks")
+
+    def __init__(self, preconditioner="auto", tol=None, max_iterations=20000, guess="auto", unroll=2, matvec="rows",
+                 block_dim=256):
+        super().__init__(preconditioner, tol, max_iterations, guess)
+        if matvec not in self.matvecs:
+            raise ModelError(f"FusedCG: matvec must be one of {self.matvecs}; got {matvec!r}")
+        if int(unroll) < 1:
+            raise ModelError(f"FusedCG: unroll must be >= 1 iterations per test; got {unroll}")
+        self.unroll, self.matvec, self.block_dim = int(unroll), matvec, int(block_dim)
+
+    def options(self):
+        return dict(super().options(), unroll=self.unroll, matvec=self.matvec)
+
+    def _reset(self):
+        self._loop = None
+
+    def solve(self, device_side=False, b=None, x=None):
+        self._ready()
+        integ = self.integrator
+        if self._loop is None:
+            from warpsoft.solvers.fused_cg import FusedCGLoop
+
+            self._loop = FusedCGLoop(integ, self.tol, self.max_iterations, unroll=self.unroll, matvec=self.matvec,
+                                     block_dim=self.block_dim)
+        b = integ.rhs if b is None else b
+        x = integ.dv if x is None else x
+        if device_side:
+            self._loop.solve(b, x, counts=integ.device_counts)
+            return 0
+        its, unconverged, rel = self._loop.solve(b, x)
+        if unconverged:
+            integ.record_unconverged(its, rel, self.tol)
+        return its
+
+
+#: the string shortcuts of the linear solvers
+LINEAR_SOLVERS = {"scipy-lagged-lu": LaggedLU, "scipy-direct": Direct, "scipy-cg": ScipyCG, "warp-cg": WarpCG,
+                  "fused-cg": FusedCG}
+
+
+def make(name="auto", device=None, **options) -> LinearSolver:
+    """The linear solver `name` (a key of LINEAR_SOLVERS, or "auto": LaggedLU on the cpu device,
+    FusedCG on CUDA) with `options` for its class, e.g. make("warp-cg", tol=1e-10). Direct is
+    exact: a `tol` given to it is ignored."""
+    if name == "auto":
+        cuda = device is not None and not wp.get_device(device).is_cpu
+        name = "fused-cg" if cuda else "scipy-lagged-lu"
+    if name not in LINEAR_SOLVERS:
+        raise ModelError(f"linear_solver must be 'auto', one of {tuple(LINEAR_SOLVERS)} or a linear-solver object "
+                         f"(warpsoft.solvers: LaggedLU(), Direct(), ScipyCG(), WarpCG(), FusedCG()); got {name!r}")
+    cls = LINEAR_SOLVERS[name]
+    if cls is Direct:  # exact: a tolerance (as for the solvers it stands in for in a comparison) is moot
+        options.pop("tol", None)
+    try:
+        return cls(**options)
+    except TypeError as exc:
+        raise ModelError(f"{cls.__name__} takes {cls.__init__.__code__.co_varnames[1:cls.__init__.__code__.co_argcount]}"
+                         f"; got {sorted(options)} ({exc})") from None
+
+
+def as_linear_solver(spec, device) -> LinearSolver:
+    """A linear-solver object from `spec`: an object (returned as is) or a name for `make`."""
+    if isinstance(spec, str):
+        return make(spec, device)
+    if not callable(getattr(spec, "bind", None)):
+        raise ModelError(f"linear_solver must be a name or a linear-solver object (the LinearSolver protocol of "
+                         f"warpsoft.solvers.linear_solvers); got {type(spec).__name__}")
+    return spec
+
+
+def batched_pcg(A, b, apply_P, dof_offsets, tol, max_iterations, x0=None):
+    """CG with per-robot scalars and convergence (a batch's robots stay independent): the dot
+    products are taken per block of `dof_offsets`; a converged block stops. Returns (x,
+    iterations, converged)."""
+    offs = dof_offsets
+    starts = offs[:-1]
+    seg = lambda v: np.add.reduceat(v, starts)
+    rep = lambda s: np.repeat(s, np.diff(offs))
+    x = np.zeros_like(b) if x0 is None else x0.copy()
+    r = b - A @ x
+    bnorm = np.sqrt(seg(b * b))
+    active = np.sqrt(seg(r * r)) > tol * bnorm
+    z = apply_P(r)
+    p = z.copy()
+    rz = seg(r * z)
+    its = 0
+    while active.any() and its < max_iterations:
+        its += 1
+        Ap = A @ p
+        pAp = seg(p * Ap)
+        alpha = np.where(active, rz / np.where(pAp != 0, pAp, 1.0), 0.0)
+        x += rep(alpha) * p
+        r -= rep(alpha) * Ap
+        active &= np.sqrt(seg(r * r)) > tol * bnorm
+        z = apply_P(r)
+        rz_new = seg(r * z)
+        beta = np.where(active, rz_new / np.where(rz != 0, rz, 1.0), 0.0)
+        p = np.where(rep(active), z + rep(beta) * p, p)
+        rz = rz_new
+    return x, its, not active.any()
