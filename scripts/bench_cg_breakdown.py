@@ -1,4 +1,4 @@
-"""Where the time of a fused-CG iteration goes, for one robot or a batch (run it through the device tool).
+"""Where the time of a fused-CG iteration goes, for one robot or a batch (on CUDA).
 
 The step of one 1577-node trunk is latency-bound on a GPU (BENCHMARKS.md): its CG iteration
 costs several times the bytes it moves. This script times each launch of an iteration alone,
@@ -11,7 +11,7 @@ that latency:
   on or above the diagonal ("upper": half the blocks read, each adding its transpose too);
 - the packed dense product (`--packed T:x`, x "global", "shared" or "wN": its block size, and
   where its x segments are read from or how many blocks one thread block takes;
-  RotatedRestInverse packed_block, packed_stage_x, packed_blocks_per_group);
+  warpsoft.solvers.experimental.StagedPackedRestInverse packed_block, stage_x, blocks_per_group);
 - two references: an empty kernel (the graph's cost per dependent launch) and one read of the
   packed inverse by a plain streaming kernel (what its bytes cost at this card's bandwidth).
 
@@ -19,14 +19,14 @@ It also times the whole captured step (median of `--steps`) and reports the part
 the CG iterations (assembly, rotations, right-hand side, initial guess, loop tests).
 
 With `--batch B` the same is done for B copies of the trunk as one block-diagonal system
-(warpsoft.batch, tensions uniform in [0, 0.1] N per cable) with the batch's dense product
+(warpsoft.sim.batch, tensions uniform in [0, 0.1] N per cable) with the batch's dense product
 (`--batch-product`, "gemm" by default: the tiled matrix-matrix product over the robots), so
 that the batch's iteration is split into its vector kernels, its dense product and its sparse
 matrix product (the packed variants are one robot's and are skipped); the products of
 `--compare-products` (the dense gemm and the HODLR form's) are also timed alone, side by side.
 
-    python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache .gpu/eq
-    python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache .gpu/eq --size 700 --batch 1024
+    python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache out/eq
+    python scripts/bench_cg_breakdown.py --device cuda:0 --equilibrium-cache out/eq --size 700 --batch 1024
 """
 from __future__ import annotations
 
@@ -38,13 +38,25 @@ import numpy as np
 import warp as wp
 
 import warpsoft as ws
-from warpsoft.batch import batch
-from warpsoft.fused_cg import FusedCG
-from warpsoft.integrator import ImplicitEuler
-from warpsoft.preconditioner import ROW_PRODUCTS, RotatedRestInverse
+from warpsoft.sim.batch import batch
+from warpsoft.solvers import FusedCG, ImplicitEuler, RotatedRestInverse
+from warpsoft.solvers.experimental import (BlasRestInverse, GatherAssembly, HODLRRestInverse,
+                                           StagedPackedRestInverse)
+from warpsoft.solvers.fused_cg import FusedCGLoop
 
-from bench_gpu import equilibrium_positions, robot_for
-from bench_step import time_steps
+from _common import equilibrium_positions, guess_spec, robot_for, time_steps
+
+ROW_PRODUCTS = ("gemm", "hodlr", "blas")  # the batch products taking the robots' residuals as rows
+ASSEMBLIES = {"atomic": None, "gather": GatherAssembly}
+
+
+def rest_inverse(product, storage, **options):
+    """The rest-inverse preconditioner (options) of a batch product."""
+    if product == "hodlr":
+        return HODLRRestInverse(storage=storage, **options)
+    if product == "blas":
+        return BlasRestInverse(storage=storage, **options)
+    return RotatedRestInverse(product=product, storage=storage, **options)
 
 
 @wp.kernel
@@ -106,32 +118,36 @@ def main(argv=None):
     ap.add_argument("--equilibrium-cache", default=None)
     ap.add_argument("--batch", type=int, default=1, help="robots in the batch (1: one robot, packed product)")
     ap.add_argument("--batch-product", default="gemm", choices=["gemm", "gemv", "hodlr", "blas"],
-                    help="the batch's dense product (RotatedRestInverse product), its inverse in the state's type")
+                    help="the batch's dense product (RotatedRestInverse product; hodlr, blas: "
+                         "warpsoft.solvers.experimental), its inverse in the state's type")
     ap.add_argument("--compare-products", nargs="*", default=["gemm", "hodlr"],
                     help="with --batch: also time these products alone, as product[:storage] (gemm, hodlr or "
-                         "blas: cuBLAS, warpsoft.blas; the inverse in the state's type unless storage, "
+                         "blas: cuBLAS, warpsoft.solvers.experimental.blas; the inverse in the state's type unless storage, "
                          "float32 or float64, says otherwise)")
     ap.add_argument("--hodlr-max-k-tiles", type=int, nargs="*", default=[8, 0],
-                    help="the hodlr products compared (RotatedRestInverse hodlr_max_k_tiles; 0: no split)")
+                    help="the hodlr products compared (HODLRRestInverse max_k_tiles; 0: no split)")
     ap.add_argument("--initial-guess", default="auto")
     ap.add_argument("--assembly", nargs="*", default=["atomic", "gather"], choices=["atomic", "gather"],
-                    help="the step matrix's summations timed (ImplicitEuler assembly)")
+                    help="the step matrix's summations timed (atomic: the default; gather: "
+                         "warpsoft.solvers.experimental.GatherAssembly)")
     a = ap.parse_args(argv)
+    try:
+        guess = guess_spec(a.initial_guess)
+    except ValueError as e:
+        ap.error(str(e))
     dev = wp.get_device(a.device)
     robot = robot_for(a.size)
     q_eq = equilibrium_positions(robot, a.size, a.equilibrium_cache)
     u = np.full(robot.num_cables, 0.05)
-    opts = dict(preconditioner_product="packed")
+    pre = RotatedRestInverse(product="packed")
     if a.batch > 1:
         robot, layout = batch([robot] * a.batch)
         q_eq = layout.join([q_eq] * a.batch)
         u = np.random.default_rng(a.batch).uniform(0.0, 0.1, robot.num_cables)
-        opts = dict(preconditioner_product=a.batch_product,
-                    preconditioner_storage=a.dtype if a.batch_product in ROW_PRODUCTS else "float32")
+        pre = rest_inverse(a.batch_product, a.dtype if a.batch_product in ROW_PRODUCTS else "float32")
         a.packed = []
-    sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, tol=a.tol, linear_solver="fused-cg",
-                       preconditioner="rotated-rest-inverse", initial_positions=q_eq, initial_guess=a.initial_guess,
-                       **opts)
+    sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=a.dtype, initial_positions=q_eq,
+                       linear_solver=FusedCG(preconditioner=pre, tol=a.tol, guess=guess))
     for _ in range(3):
         sim.step(u)
     sec, its, _ = time_steps(sim, u, a.steps)
@@ -160,11 +176,11 @@ def main(argv=None):
         us = per_launch_us(lambda: wp.launch(stream_read, v4.size, inputs=[v4, sink], device=dev), dev, a.reps)
         row("stream read of the stored inverse", f"{flat.size * 4 / 1e6:.1f} MB, {flat.size * 4 / us / 1e3:.0f} GB/s",
             us)
-    cg = s._fused
+    cg = s.linear._loop  # the solver's own fused CG (made by its first solve)
     base = {}
     for mv in ("rows", "blocks", "upper"):
         for bd in a.block_dims:
-            f = FusedCG(s, a.tol, s.max_iterations, block_dim=bd, matvec=mv)
+            f = FusedCGLoop(s, a.tol, s.max_iterations, block_dim=bd, matvec=mv)
             if mv == "rows":
                 base[bd] = row("cg_update", f"{bd} threads per block", per_launch_us(lambda: f._update(x), dev, a.reps))
             row(f"cg_matvec ({mv})", f"{bd} threads per block", per_launch_us(f._matvec, dev, a.reps))
@@ -179,8 +195,8 @@ def main(argv=None):
         compared = [(p, st or a.dtype, k) for p, st in specs
                     for k in (a.hodlr_max_k_tiles if p == "hodlr" else [None])]
         for product, storage, k in compared:  # the batch's products side by side, on their own buffers
-            opts = {} if k is None else dict(hodlr_max_k_tiles=k)
-            P = RotatedRestInverse(s, sim.dt, storage=storage, product=product, **opts)
+            opts = {} if k is None else dict(max_k_tiles=k)
+            P = rest_inverse(product, storage, **opts).build(s, sim.dt)
             form = ""
             if product == "hodlr":
                 form = (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, padded "
@@ -194,21 +210,24 @@ def main(argv=None):
     row("outside the CG iterations", "step - iterations x iteration", step_us - its * it_us)
     # the step's parts outside the CG, last: they overwrite the solver's matrix and guess history
     st, few = sim.state, max(1, a.reps // 10)
+    own = "atomic" if s.assembly is None else s.assembly.name
     for assembly in a.assembly:
-        s_a = s if assembly == s.assembly else ImplicitEuler(m, linear_solver="fused-cg", assembly=assembly)
+        make = ASSEMBLIES[assembly]
+        s_a = s if assembly == own else ImplicitEuler(m, linear_solver="fused-cg",
+                                                       assembly=None if make is None else make())
         s_a.preconditioner = s.preconditioner  # its nodal rotations are refreshed too
         row("assembly", f"{assembly}: forces, blocks, cables, rhs, rotations", per_launch_us(
             lambda: s_a.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=False), dev, few))
     if s.guess is not None:
         row("projection guess", "project + record", per_launch_us(
-            lambda: (s.guess.project(m.A, s.rhs, s.dv), s.guess.record(s.dv)), dev, few))
+            lambda: (s.guess.project(s.A, s.rhs, s.dv), s.guess.record(s.dv)), dev, few))
     for spec in a.packed:
         T, where = spec.split(":")
         W = int(where[1:]) if where.startswith("w") else 1
-        P = RotatedRestInverse(s, sim.dt, product="packed", packed_block=int(T), packed_stage_x=where == "shared",
-                               packed_blocks_per_group=W)
+        P = StagedPackedRestInverse(packed_block=int(T), stage_x=where == "shared",
+                                    blocks_per_group=W).build(s, sim.dt)
         s.preconditioner = P
-        f = FusedCG(s, a.tol, s.max_iterations, block_dim=cg.block_dim, matvec=cg.matvec)
+        f = FusedCGLoop(s, a.tol, s.max_iterations, block_dim=cg.block_dim, matvec=cg.matvec)
         row("packed product", f"{T}x{T} blocks, x {where}", per_launch_us(f._precondition, dev, a.reps))
         row("iteration with it", f"{T}x{T} blocks, x {where}", per_launch_us(lambda: f.iteration(x), dev, a.reps))
         s.preconditioner = P0

@@ -1,21 +1,19 @@
 """Benchmark of the batched preconditioner product alone: Y = X P for X the B x n matrix of the
 robots' rotated residuals R^T r (one row per robot) and P = A_0^{-1} (n x n, symmetric), the
-product that costs a batch's CG iteration 2 B n^2 flops (warpsoft.preconditioner.RotatedRestInverse,
-product="gemm"; kernels/precond.py tile_gemm_kernel).
+product that costs a batch's CG iteration 2 B n^2 flops (warpsoft.solvers.preconditioners.RotatedRestInverse,
+product="gemm"; kernels/preconditioner_products.py tile_gemm_kernel).
 
 For each (state type, precision, tile, threads) variant: the median time of one product, its
 rate [TFLOP/s], and its error against the float64 product of the same (rounded) inputs, as the
 largest ratio |Y - Y_exact| / (|X| |P|) entry by entry (the forward-error bound's scale: float32
 sums give ~n 2^-24 at worst, TF32 inputs ~2^-11). X and P are random (P symmetric positive
-definite, of the trunk's size): the timing does not depend on the values. Run it through the device tool:
+definite, of the trunk's size): the timing does not depend on the values. On CUDA:
 
     python scripts/bench_gemm.py --device cuda:0 [--robots 1024] [--dofs 2127]
-        [--variants float32:default:64x64x32:128 float32:tf32:128x128x32:256 float32:default:64x64x32:128:4 ...]
+        [--variants float32:default:64x64x32:128 float32:tf32:128x128x32:256 ...]
 
-A fifth field splits the inner dimension over that many thread blocks per output tile, their
-partial tiles added by atomics (tile_gemm_kernel split_k; the output zeroed before each product,
-inside the timed launch sequence). The precision "blas" times the library GEMM instead
-(warpsoft.blas, product="blas": cuBLAS on CUDA, numpy's BLAS on the CPU), its third field the
+The precision "blas" times the library GEMM instead
+(warpsoft.solvers.experimental.blas, product="blas": cuBLAS on CUDA, numpy's BLAS on the CPU), its third field the
 backend: float64:blas:auto, float64:blas:cublas, float32:blas:cupy, float64:blas:torch.
 """
 from __future__ import annotations
@@ -27,28 +25,24 @@ import time
 import numpy as np
 import warp as wp
 
-sys.path.insert(0, __file__.rsplit("/scripts/", 1)[0])  # kernels/ from a checkout
-from kernels.precond import tile_gemm_kernel  # noqa: E402
-from warpsoft.blas import RowsTimesMatrix  # noqa: E402
+sys.path.insert(0, __file__.rsplit("/scripts/", 1)[0])  # warpsoft from a checkout
+from warpsoft.kernels.preconditioner_products import tile_gemm_kernel  # noqa: E402
+from warpsoft.solvers.experimental.blas import RowsTimesMatrix  # noqa: E402
 
-DEFAULT_VARIANTS = [  # the most telling first (a run cut short keeps them; each tile compiles for ~40 s on an H100)
-    "float64:blas:auto", "float32:blas:auto", "float32:default:64x64x32:128", "float32:default:64x64x32:128:4",
-    "float64:default:64x64x32:128",
-    "float64:default:64x64x32:128:4", "float32:default:128x64x32:256", "float32:default:64x64x32:128:8",
-    "float32:tf32:64x64x32:128",
+DEFAULT_VARIANTS = [  # the most telling first (each tile compiles for ~40 s on an H100)
+    "float64:blas:auto", "float32:blas:auto", "float32:default:64x64x32:128", "float64:default:64x64x32:128",
+    "float32:default:128x64x32:256", "float32:tf32:64x64x32:128",
 ]
 
 
-def tile_product(kernel, X, P, Y, tile, block_dim, device, split_k=1):
-    """Y = X P by the tile `kernel` (with split_k > 1 Y is zeroed first, as the preconditioner does)."""
+def tile_product(kernel, X, P, Y, tile, block_dim, device):
+    """Y = X P by the tile `kernel`."""
     tm, tn, tk = tile
     B, n = X.shape
-    dims = [-(-B // tm), -(-n // tn)] + ([split_k] if split_k > 1 else [])
+    dims = [-(-B // tm), -(-n // tn)]
     args = [X, P, -(-n // tk), Y]
 
     def product():
-        if split_k > 1:
-            Y.zero_()
         wp.launch_tiled(kernel, dim=dims, block_dim=block_dim, device=device, inputs=args)
     return product
 
@@ -77,7 +71,7 @@ def main(argv=None):
     ap.add_argument("--dofs", type=int, default=2127, help="n (2127: the 709-node trunk)")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--variants", nargs="*", default=DEFAULT_VARIANTS,
-                    help="state type:precision:robotsxDOFsxinner:threads[:split_k], or state type:blas:backend")
+                    help="state type:precision:robotsxDOFsxinner:threads, or state type:blas:backend")
     a = ap.parse_args(argv)
     wp.init()
     dev = wp.get_device(a.device)
@@ -90,12 +84,13 @@ def main(argv=None):
     name = dev.name if dev.is_cuda else "cpu"
     print(f"# {name}, warp {wp.__version__}, {time.strftime('%Y-%m-%d')}: Y = X P, B = {B}, n = {n}, "
           f"{flops / 1e9:.2f} GFLOP per product, median of {a.repeats}")
-    print("| state | precision | tile (robots x DOFs x inner) | threads | split k | ms | TFLOP/s | max error / (|X| |P|) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| state | precision | tile (robots x DOFs x inner) | threads | ms | TFLOP/s | max error / (|X| |P|) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for spec in a.variants:
         dtype, precision, tile, *rest = spec.split(":")
+        if precision != "blas" and len(rest) != 1:
+            sys.exit(f"--variants {spec}: expected state type:precision:robotsxDOFsxinner:threads")
         threads = rest[0] if precision != "blas" else "-"
-        split = int(rest[1]) if len(rest) > 1 else 1
         tile = tile if precision == "blas" else tuple(int(t) for t in tile.split("x"))
         scalar = wp.float32 if dtype == "float32" else wp.float64
         npd = np.float32 if dtype == "float32" else np.float64
@@ -108,17 +103,17 @@ def main(argv=None):
                 f = RowsTimesMatrix(X, P, Y, backend=tile)
                 product, tile = f, f.backend
             else:
-                kernel = tile_gemm_kernel(scalar, *tile, precision, split_k=split)
-                product = tile_product(kernel, X, P, Y, tile, int(threads), dev, split)
+                kernel = tile_gemm_kernel(scalar, *tile, precision)
+                product = tile_product(kernel, X, P, Y, tile, int(threads), dev)
             sec = time_product(product, dev, a.repeats)
         except Exception as e:  # noqa: BLE001 - a tile that does not compile for this card: report, go on
-            print(f"| {dtype} | {precision} | {label(tile)} | {threads} | {split} | failed: "
+            print(f"| {dtype} | {precision} | {label(tile)} | {threads} | failed: "
                   f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:160]} | | |", flush=True)
             continue
         exact = Xr.astype(np.float64) @ Pr.astype(np.float64)
         scale = np.abs(Xr.astype(np.float64)) @ np.abs(Pr.astype(np.float64))
         err = float(np.max(np.abs(Y.numpy() - exact) / scale))
-        print(f"| {dtype} | {precision} | {label(tile)} | {threads} | {split} | {1e3 * sec:.3f} | "
+        print(f"| {dtype} | {precision} | {label(tile)} | {threads} | {1e3 * sec:.3f} | "
               f"{flops / sec / 1e12:.2f} | {err:.2e} |", flush=True)
 
 

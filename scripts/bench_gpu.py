@@ -1,5 +1,5 @@
-"""Benchmark of the step loop across mesh sizes, batch sizes, precisions and solver variants (run
-it through the device tool for CUDA figures; on the CPU it runs the small cases).
+"""Benchmark of the step loop across mesh sizes, batch sizes, precisions and solver variants (CUDA
+figures on a GPU; on the CPU it runs the small cases).
 
 Part 1, one robot: the generated trunk at ~1000, 2052 (709 nodes), 5103 (1577 nodes), ~20 000 and
 ~100 000 tetrahedra, each step from the static equilibrium under 0.05 N per cable: ms per step
@@ -8,17 +8,19 @@ bandwidth sets for one CG iteration: the bytes one iteration must move (the BSR 
 indices once, the vector gathers, the CG vector updates and, with the rotated rest inverse, its
 dense matrix once) over the card's copy bandwidth measured here (a large device-to-device copy,
 bytes read + written). Variants compared in the same run: the preconditioner (block Jacobi or the
-rotated rest-shape inverse, warpsoft.preconditioner), the CG (warp.optim.linear's "warp-cg" or
-the fused "fused-cg", warpsoft.fused_cg) and, on CUDA, the step replayed as a CUDA graph or
+rotated rest-shape inverse, warpsoft.solvers.preconditioners; with --two-level the experimental
+RotatedTwoLevel), the CG (warp.optim.linear's "warp-cg" or
+the fused "fused-cg", warpsoft.solvers.fused_cg) and, on CUDA, the step replayed as a CUDA graph or
 launched from Python (warp-cg: CG's host check every 10 iterations).
 
 Part 2, batches: B copies of the 709- and 1577-node trunks (tensions uniform in [0, 0.1] N per
-cable) as one block-diagonal system (warpsoft.batch) (on CUDA: each of `--solvers` with the
+cable) as one block-diagonal system (warpsoft.sim.batch) (on CUDA: each of `--solvers` with the
 shared rotated rest inverse, CUDA graph; on the CPU CG on a lagged sparse LU): robot-steps
 per second for each B. On CUDA the rotated rest inverse's dense product is compared in its
 forms: "gemv" (one load of the float32 inverse per 8 robots), "packed" (the same with only its
 upper-triangle blocks stored) and "gemm" (a tiled matrix-matrix product over the robots, the
-inverse stored in the state's type).
+inverse stored in the state's type), and with --products the experimental "hodlr" and "blas"
+(warpsoft.solvers.experimental).
 
     python scripts/bench_gpu.py --device cuda:0 [--dtypes float32 float64] [--steps 20] [--sizes ...]
         [--batches 1 16 256 1024] [--json out.json]
@@ -35,13 +37,13 @@ import numpy as np
 import warp as wp
 
 import warpsoft as ws
-from warpsoft.batch import batch
-from warpsoft.integrator import GUESSLESS_SOLVERS, INITIAL_GUESSES, PROJECTION
+from warpsoft.sim.batch import batch
+from warpsoft.solvers import BlockJacobi, FusedCG, LaggedLU, RotatedRestInverse, WarpCG
+from warpsoft.solvers.experimental import (BlasRestInverse, FusedCGUpper, GatherAssembly, HODLRRestInverse,
+                                           RotatedTwoLevel, StagedPackedRestInverse)
 
-from bench_step import generated_trunk, time_steps
-
-# key -> preset or (n_radial, n_axial, sectors) of the generated trunk
-RESOLUTIONS = {"1k-tets": (2, 8, 6), "700": None, "1550": "paper", "20k-tets": (4, 80, 7), "100k-tets": (6, 160, 8)}
+from _common import (RESOLUTIONS, blas_specs, equilibrium_positions, gemm_specs, guess_spec, robot_for,
+                     time_steps)
 
 
 def copy_bandwidth(device, nbytes=1 << 28):
@@ -99,88 +101,38 @@ def try_measure(sim, u, steps, label, warmup=3):
         return None
 
 
-def guess_options(spec):
-    """ImplicitEuler options of an --initial-guess entry: "projection:K" is the projection over the
-    last K solutions (guess_history), any other name that guess with its defaults. ValueError for
-    an entry that is neither."""
-    name, colon, history = spec.partition(":")
-    names = ("auto", PROJECTION, *INITIAL_GUESSES)
-    if name not in names or (colon and (name != PROJECTION or not history.isdigit())):
-        raise ValueError(f"--initial-guess {spec}: not one of {', '.join(names)}, {PROJECTION}:K")
-    return dict(initial_guess=name, **({"guess_history": int(history)} if colon else {}))
+def linear_solver(solver, preconditioner, tol, max_iterations, guess, fused=None):
+    """The linear-solver object of a compared variant: `solver` "warp-cg" or "fused-cg" (with
+    `fused` = (unroll, matvec, block_dim); matvec "upper" is the experimental FusedCGUpper)."""
+    if solver == "warp-cg":
+        return WarpCG(preconditioner=preconditioner, tol=tol, max_iterations=max_iterations, guess=guess)
+    unroll, matvec, block_dim = fused
+    cls = FusedCGUpper if matvec == "upper" else FusedCG
+    return cls(preconditioner=preconditioner, tol=tol, max_iterations=max_iterations, guess=guess, unroll=unroll,
+               matvec=matvec, block_dim=block_dim)
 
 
-def equilibrium_positions(robot, key, cache_dir):
-    """The robot's static equilibrium positions [m], read from `cache_dir`/<key>.npy when a file
-    there has the robot's shape (the 100k-tet trunk's Newton solve takes minutes on the host,
-    which a device run would hold the GPU for), else solved and written there."""
-    import pathlib
-
-    path = None if cache_dir is None else pathlib.Path(cache_dir) / f"equilibrium-{key}.npy"
-    if path is not None and path.exists():
-        q = np.load(path)
-        if q.shape == (robot.num_nodes, 3):
-            return q
-    q = robot.equilibrium().positions
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.save(path, q)
-    return q
+def rest_inverse(product, storage, options):
+    """The rest-inverse preconditioner (options) of a batch `product`: gemv, packed, gemm
+    (RotatedRestInverse), hodlr (HODLRRestInverse) or blas (BlasRestInverse)."""
+    if product == "hodlr":
+        return HODLRRestInverse(storage=storage, **options)
+    if product == "blas":
+        return BlasRestInverse(storage=storage, **options)
+    return RotatedRestInverse(product=product, storage=storage, **options)
 
 
-def pulled_step_system(key, steps, tension, cache_dir=None, **sim_options):
-    """(simulator, A, b): the step system A dv = b (scipy CSR, float64) of the trunk `key` after
-    `steps` steps from its static equilibrium under `tension` [N] per cable, assembled for the next
-    step (ImplicitEuler.assemble)."""
-    robot = robot_for(key)
-    q = equilibrium_positions(robot, key, cache_dir)
-    sim = ws.Simulator(robot, dt=0.01, initial_positions=q, **sim_options)
-    u = np.full(robot.num_cables, tension)
-    for _ in range(steps):
-        sim.step(u)
-    s, st = sim.solver, sim.state
-    s.assemble(st.q, s.v_k, s.y, sim.control.tensions, sim.dt, first=True)
-    return sim, s._scipy_matrix().tocsr(), s.rhs.numpy().astype(np.float64).ravel()
+def assembly_of(name):
+    """The Simulator's assembly option of an --assembly entry."""
+    return GatherAssembly() if name == "gather" else None
 
 
-def robot_for(key):
-    res = RESOLUTIONS[key]
-    if res is None:
-        return generated_trunk("softrobots")
-    if isinstance(res, str):
-        return generated_trunk(res)
-    return generated_trunk(resolution=res)
-
-
-def gemm_options(specs, dtype):
-    """(storage, RotatedRestInverse options: tile, block_dim, gemm_split_k, hodlr_max_k_tiles) of
-    each "MxNxK:threads[:storage][:kS][:hT]" in `specs`; the storage defaults to the state's
-    `dtype`, the split of the inner dimension (kS: S thread blocks per output tile) to 1; hT: the
-    hodlr product's most inner tiles per thread block (RotatedRestInverse hodlr_max_k_tiles; the
-    spec then serves the hodlr product only)."""
-    out = []
-    for spec in specs:
-        tile, threads, *rest = spec.split(":")
-        split = [int(r[1:]) for r in rest if r.startswith("k")]
-        chain = [int(r[1:]) for r in rest if r.startswith("h")]
-        storage = [r for r in rest if r[0] not in "kh"]
-        opts = dict(tile=tuple(int(t) for t in tile.split("x")), block_dim=int(threads),
-                    gemm_split_k=split[0] if split else 1)
-        if chain:
-            opts.update(hodlr_max_k_tiles=chain[0])
-        out.append((storage[0] if storage else dtype, opts))
-    return out
-
-
-def blas_options(specs):
-    """(storage, RotatedRestInverse options: blas_backend) of each "storage[:backend]" in `specs`."""
-    out = []
-    for spec in specs:
-        storage, _, backend = spec.partition(":")
-        if storage not in ("float32", "float64"):
-            raise ValueError(f"--blas {spec}: the storage must be float32 or float64")
-        out.append((storage, dict(blas_backend=backend or "auto")))
-    return out
+def guess_text(sim):
+    """The initial guess the solver of `sim` runs with, as an --initial-guess entry ("-": none)."""
+    s = sim.solver
+    if s.linear.guess is None:
+        return "-"
+    return s.initial_guess + (f":{s.guess.history}" if s.guess is not None else "")
 
 
 def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),), two_level=()):
@@ -188,7 +140,7 @@ def variants(device, dofs, dense_max_dofs, solvers, fused=((1, "rows", 256),), t
     default solver (CG on a lagged sparse LU); on CUDA warp-cg with block Jacobi and, where the
     robot is small enough, the rotated rest inverse, each replayed as a graph or launched from
     Python, and the rotated rest inverse's packed (upper-triangle) product in a graph; fused-cg
-    with each of them in a graph, for each of `fused` ((cg_unroll, cg_matvec, cg_block_dim) options),
+    with each of them in a graph, for each of `fused` ((unroll, matvec, block_dim) FusedCG options),
     and with the two-level preconditioner for each of `two_level` (coarse_modes, any robot size)."""
     if wp.get_device(device).is_cpu:
         return [("scipy-lagged-lu", "-", "-", False, None)]
@@ -213,28 +165,29 @@ def main(argv=None):
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
     ap.add_argument("--steps", type=int, default=20)
-    ap.add_argument("--tol", type=float, default=1e-6, help="relative CG tolerance (the issue's 1e-6)")
+    ap.add_argument("--tol", type=float, default=1e-6, help="relative CG tolerance")
     ap.add_argument("--sizes", nargs="*", default=["1k-tets", "700", "1550", "20k-tets"], choices=list(RESOLUTIONS))
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 16])
     ap.add_argument("--batch-meshes", nargs="*", default=["700", "1550"], choices=["700", "1550"])
-    ap.add_argument("--dense-max-dofs", type=int, default=12000)
+    ap.add_argument("--dense-max-dofs", type=int, default=12000,
+                    help="one robot: the largest robot (DOFs) given the dense rotated rest inverse")
     ap.add_argument("--products", nargs="*", default=["gemv", "packed", "gemm"],
                     choices=["gemv", "packed", "gemm", "hodlr", "blas"],
-                    help="the batches' dense preconditioner products compared on CUDA (blas: cuBLAS, "
-                         "warpsoft.blas; its variants: --blas)")
+                    help="the batches' dense preconditioner products compared on CUDA (hodlr, blas: "
+                         "warpsoft.solvers.experimental HODLRRestInverse, BlasRestInverse; blas's variants: --blas)")
     ap.add_argument("--cpu-batch-variants", action="store_true",
                     help="on the CPU, time the batches' Warp-solver variants (--solvers, --products, ...) as on "
                          "CUDA, instead of the CPU default solver (Warp's CPU kernels run on one core)")
     ap.add_argument("--blas", nargs="*", default=["float64:auto"],
                     help="the blas product's variants compared, as storage[:backend] (storage: float32 or "
-                         "float64, the stored inverse's type and the GEMM's; backend: warpsoft.blas.BLAS_BACKENDS, "
-                         "default auto)")
+                         "float64, the stored inverse's type and the GEMM's; backend: "
+                         "warpsoft.solvers.experimental.blas.BLAS_BACKENDS, default auto)")
     ap.add_argument("--single-products", nargs="*", default=["-", "gemv", "packed"], choices=["-", "gemv", "packed"],
                     help="one robot on CUDA: the preconditioners compared ('-': block Jacobi; gemv, packed: the "
                          "rotated rest inverse's products); --two-level adds the two-level ones")
     ap.add_argument("--initial-guess", nargs="*", default=["auto"],
-                    help="the CG's initial guesses compared (ImplicitEuler initial_guess: auto, zero, previous, "
-                         "linear, quadratic, projection; projection:K keeps the last K solutions, guess_history; "
+                    help="the CG's initial guesses compared (the solver's guess: auto, zero, previous, linear, "
+                         "quadratic, projection; projection:K keeps the last K solutions, ProjectionGuess(K); "
                          "on the CPU the batches take the first)")
     ap.add_argument("--warmup", type=int, default=3,
                     help="untimed steps before the timed ones (at least 3); the projection's history fills with "
@@ -242,19 +195,21 @@ def main(argv=None):
     ap.add_argument("--single-storage", nargs="*", default=["float32"], choices=["float32", "float64"],
                     help="one robot on CUDA: the dense inverse's storage types compared (gemv and packed)")
     ap.add_argument("--packed-block", type=int, default=None,
-                    help="one robot on CUDA: the packed product's block size (RotatedRestInverse packed_block; default 32)")
+                    help="one robot on CUDA: the packed product's block size (RotatedRestInverse packed_block; "
+                         "default 32)")
     ap.add_argument("--packed-x", nargs="*", default=["global"], choices=["global", "shared"],
                     help="one robot on CUDA: where the packed product reads its x segments from, compared "
-                         "(RotatedRestInverse packed_stage_x)")
+                         "(shared: warpsoft.solvers.experimental.StagedPackedRestInverse stage_x)")
     ap.add_argument("--gemm", nargs="*", default=["64x64x32:128"],
-                    help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage][:kS][:hT] "
-                         "(storage: float32 or float64, default the state's type; kS: the inner dimension "
-                         "split over S thread blocks per output tile; hT: the hodlr product's most inner tiles "
-                         "per thread block, 0 for no split, such a spec serving hodlr only)")
+                    help="the batches' gemm products compared, as robotsxDOFsxinner:threads[:storage][:hT] "
+                         "(storage: float32 or float64, default the state's type; hT: the hodlr product's most "
+                         "inner tiles per thread block, HODLRRestInverse max_k_tiles, 0 for no split, such a "
+                         "spec serving hodlr only)")
     ap.add_argument("--assembly", nargs="*", default=["atomic"], choices=["atomic", "gather"],
-                    help="how the step matrix's blocks are summed (ImplicitEuler assembly), compared")
+                    help="how the step matrix's blocks are summed, compared (gather: "
+                         "warpsoft.solvers.experimental.GatherAssembly)")
     ap.add_argument("--two-level", type=int, nargs="*", default=[],
-                    help="also the rotated-two-level preconditioner with these coarse_modes (fused-cg)")
+                    help="also the experimental RotatedTwoLevel preconditioner with these coarse_modes (fused-cg)")
     ap.add_argument("--solvers", nargs="*", default=["fused-cg", "warp-cg"], choices=["fused-cg", "warp-cg"],
                     help="the CG implementations compared on CUDA")
     ap.add_argument("--unroll", type=int, nargs="*", default=[2],
@@ -262,7 +217,7 @@ def main(argv=None):
                          "the batches use the first")
     ap.add_argument("--cg-matvec", nargs="*", default=["rows"], choices=["rows", "blocks", "upper"],
                     help="fused-cg: its matrix product, a thread per node, per nonzero block or per block on or above "
-                         "the diagonal (one robot: with each "
+                         "the diagonal (upper: warpsoft.solvers.experimental.FusedCGUpper) (one robot: with each "
                          "--unroll and --cg-block-dim; batches: each)")
     ap.add_argument("--cg-block-dim", type=int, nargs="*", default=[256],
                     help="fused-cg: threads per block of its vector kernels (single robot)")
@@ -272,11 +227,12 @@ def main(argv=None):
     ap.add_argument("--equilibrium-cache", default=None,
                     help="folder of the trunks' static equilibria (read if there, else solved and written)")
     a = ap.parse_args(argv)
-    for spec in a.initial_guess:
-        try:
-            guess_options(spec)
-        except ValueError as e:
-            ap.error(str(e))
+    try:
+        guesses = {spec: guess_spec(spec) for spec in a.initial_guess}
+        gemm_specs(a.gemm, "float64")
+        blas_specs(a.blas)
+    except ValueError as e:
+        ap.error(str(e))
     fused = list(itertools.product(a.unroll, a.cg_matvec, a.cg_block_dim))
     dev = wp.get_device(a.device)
     bw = None if dev.is_cpu else copy_bandwidth(dev)
@@ -300,29 +256,31 @@ def main(argv=None):
                     continue
                 if storage != a.single_storage[0] and product not in ("gemv", "packed"):
                     continue  # the storage types matter to the dense products only
-                opts = dict(linear_solver=solver) if dev.is_cpu else dict(
-                    linear_solver=solver, preconditioner=pre, dense_max_dofs=a.dense_max_dofs, graph=graph,
-                    preconditioner_product=product if product in ("gemv", "packed") else "auto")
-                opts.update(**guess_options(guess), preconditioner_storage=storage, assembly=assembly)
-                if product == "packed":
-                    popts = dict(packed_stage_x=px == "shared")
-                    if a.packed_block is not None:
-                        popts.update(packed_block=a.packed_block)
-                    opts.update(preconditioner_options=popts)
-                if pre == "rotated-two-level":
-                    opts.update(coarse_modes=int(product[2:]))
-                if f is not None:
-                    opts.update(cg_unroll=f[0], cg_matvec=f[1], cg_block_dim=f[2])
+                if dev.is_cpu:
+                    linear = LaggedLU(tol=a.tol)
+                else:
+                    if pre == "block-jacobi":
+                        P = BlockJacobi()
+                    elif pre == "rotated-two-level":
+                        P = RotatedTwoLevel(coarse_modes=int(product[2:]))
+                    else:
+                        popts = dict(storage=storage)
+                        if product == "packed" and a.packed_block is not None:
+                            popts.update(packed_block=a.packed_block)
+                        P = (StagedPackedRestInverse(stage_x=True, **popts) if product == "packed" and px == "shared"
+                             else RotatedRestInverse(product=product, **popts))
+                    linear = linear_solver(solver, P, a.tol, a.max_iterations, guesses[guess], f)
                 fcfg = "-" if f is None else " ".join(map(str, f))
-                guess_label = "-" if solver in GUESSLESS_SOLVERS else guess  # the direct and lagged-LU solves take none
                 if product in ("gemv", "packed"):
                     block = f", {a.packed_block}x{a.packed_block} blocks" if product == "packed" and a.packed_block else ""
                     block += ", x staged" if product == "packed" and px == "shared" else ""
                     product = f"{product} ({storage}{block})"
                 if assembly != "atomic":
                     product = f"{product}, {assembly} assembly"
-                sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
-                                   max_iterations=a.max_iterations, initial_positions=q_eq, **opts)
+                sim = ws.Simulator(robot, dt=0.01, device=a.device, dtype=dtype, linear_solver=linear,
+                                   assembly=assembly_of(assembly), graph=None if dev.is_cpu else graph,
+                                   initial_positions=q_eq)
+                guess_label = "-" if sim.solver.linear.guess is None else guess  # the direct and lagged-LU solves take none
                 got = try_measure(sim, u, a.steps, f"~{key} {dtype} {solver} {pre} {product} graph={graph} "
                                                    f"fused={fcfg} guess={guess}", a.warmup)
                 if got is None:
@@ -331,7 +289,7 @@ def main(argv=None):
                 floor = None if bw is None else 1e3 * cg_iteration_bytes(sim.solver) / bw
                 row = dict(part="single", trunk=key, nodes=robot.num_nodes, tets=robot.mesh.num_tets, dtype=dtype,
                            solver=solver, preconditioner=pre, product=product, graph=graph, fused=fcfg,
-                           initial_guess=guess, ms_per_step=ms,
+                           initial_guess=guess_label, ms_per_step=ms,
                            cg_its_per_step=its, unconverged=failed,
                            ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                 rows.append(row)
@@ -360,29 +318,33 @@ def main(argv=None):
                     (solver, "rotated-rest-inverse", p, storage, g, mv, guess, asm)
                     for asm in a.assembly for guess in a.initial_guess
                     for solver in a.solvers for mv in matvecs(solver) for p in a.products
-                    for storage, g in (gemm_options(a.gemm, dtype) if p in ("gemm", "hodlr")
-                                       else blas_options(a.blas) if p == "blas" else [("float32", {})])
-                    if p == "hodlr" or "hodlr_max_k_tiles" not in g] + [
+                    for storage, g in (gemm_specs(a.gemm, dtype) if p in ("gemm", "hodlr")
+                                       else blas_specs(a.blas) if p == "blas" else [("float32", {})])
+                    if p == "hodlr" or "max_k_tiles" not in g] + [
                     (solver, "rotated-two-level", k, None, {}, mv, guess, asm) for asm in a.assembly
                     for guess in a.initial_guess for solver in a.solvers for mv in matvecs(solver)
                     for k in a.two_level]
-                opts = guess_options(a.initial_guess[0])
-                if not cpu_default:
-                    opts.update(dense_max_dofs=a.dense_max_dofs, cg_unroll=a.unroll[0])
                 print(f"[{time.strftime('%H:%M:%S')}] building ~{key} x {B} {dtype}", file=sys.stderr, flush=True)
-                sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, tol=a.tol,
-                                   max_iterations=a.max_iterations, initial_positions=layout.join([q_eq] * B), **opts)
+                sim = None
                 for solver, pre, product, storage, pre_opts, mv, guess, asm in configs:
-                    if pre == "rotated-two-level":  # "product": its coarse_modes
-                        sim.configure_solver(linear_solver=solver, preconditioner=pre, coarse_modes=product,
-                                             preconditioner_options={}, cg_matvec=mv, assembly=asm,
-                                             **guess_options(guess))
-                        sim.reset(positions=layout.join([q_eq] * B))
-                    elif product is not None:
+                    if solver is None:
+                        linear = LaggedLU(tol=a.tol)
+                    else:
+                        if pre == "rotated-two-level":  # "product": its coarse_modes
+                            P = RotatedTwoLevel(coarse_modes=product)
+                        else:
+                            opts = dict(pre_opts)
+                            if product == "gemm":
+                                opts.pop("max_k_tiles", None)
+                            P = rest_inverse(product, storage, opts)
+                        linear = linear_solver(solver, P, a.tol, a.max_iterations, guesses[guess],
+                                               (a.unroll[0], mv, 256))
+                    if sim is None:
+                        sim = ws.Simulator(joined, dt=0.01, device=a.device, dtype=dtype, linear_solver=linear,
+                                           assembly=assembly_of(asm), initial_positions=layout.join([q_eq] * B))
+                    else:
                         # the same simulator (model, batch) with another solver: new preconditioner, captures
-                        sim.configure_solver(linear_solver=solver, preconditioner=pre, preconditioner_product=product,
-                                             preconditioner_storage=storage, preconditioner_options=pre_opts,
-                                             cg_matvec=mv, assembly=asm, **guess_options(guess))
+                        sim.configure_solver(linear_solver=linear, assembly=assembly_of(asm))
                         sim.reset(positions=layout.join([q_eq] * B))
                     got = try_measure(sim, u, a.steps,
                                       f"~{key} {dtype} B={B} {solver} {mv} {product} {pre_opts} {guess} {asm}", a.warmup)
@@ -394,29 +356,29 @@ def main(argv=None):
                     pre = P.name if P else sim.solver.linear_solver
                     product = getattr(P, "product", None) or (f"k={P.coarse_modes}" if hasattr(P, "coarse_modes") else "-")
                     if product in ("gemm", "hodlr"):
-                        split = f", split k {P.split_k}" if P.split_k > 1 and product == "gemm" else ""
                         form = (f", {P.hodlr_levels} levels, tol {P.hodlr_tol:g}, rank <= {P.hodlr_form.max_rank()}, "
                                 f"<= {P.hodlr_max_k_tiles or 'all'} k-tiles per block"
                                 if product == "hodlr" else "")
-                        product = f"{product} ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{split}{form})"
+                        product = f"{product} ({'x'.join(map(str, P.tile))}/{P.block_dim}, {P.storage}{form})"
                     if product == "blas":
                         product = f"blas ({P.blas.backend}, {P.storage})"
-                    if sim.solver.assembly != "atomic":
-                        product = f"{product}, {sim.solver.assembly} assembly"
-                    g = sim.solver.guess
-                    guess = sim.solver.initial_guess + (f":{g.history}" if g is not None else "")
+                    assembly = "atomic" if sim.solver.assembly is None else sim.solver.assembly.name
+                    if assembly != "atomic":
+                        product = f"{product}, {assembly} assembly"
+                    guess = guess_text(sim)
+                    matvec = getattr(sim.solver.linear, "matvec", None)
                     row = dict(part="batch", trunk=key, dtype=dtype, B=B, nodes=joined.num_nodes,
-                               solver=sim.solver.linear_solver, cg_matvec=sim.solver.cg_matvec, preconditioner=pre,
+                               solver=sim.solver.linear_solver, cg_matvec=matvec, preconditioner=pre,
                                product=product, storage=storage, graph=sim.graph, initial_guess=guess,
-                               assembly=sim.solver.assembly,
+                               assembly=assembly,
                                ms_per_step=ms,
                                robot_steps_per_s=1e3 * B / ms, cg_its_per_step=its, unconverged=failed,
                                ms_per_cg_it=ms / its if its else None, floor_ms_per_cg_it=floor)
                     rows.append(row)
                     name = sim.solver.linear_solver
-                    name += f" ({sim.solver.cg_matvec})" if name == "fused-cg" else ""
+                    name += f" ({matvec})" if matvec is not None else ""
                     print(f"| ~{key} | {dtype} | {B} | {joined.num_nodes} | {name} | {pre} | {product} | "
-                          f"{'-' if name in GUESSLESS_SOLVERS else guess} | {ms:.3f} | "
+                          f"{guess} | {ms:.3f} | "
                           f"{1e3 * B / ms:.0f} | {its:.1f} | {failed} | {'-' if not its else f'{ms / its:.4f}'} | "
                           f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
                 del sim

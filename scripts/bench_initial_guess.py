@@ -1,5 +1,5 @@
-"""CG iterations per step for each initial guess of the iterative solve (ImplicitEuler
-initial_guess): the generated trunks from their static equilibrium, fused-cg (the CUDA
+"""CG iterations per step for each initial guess of the iterative solve (the linear solver's
+`guess`, warpsoft.solvers.initial_guess): the generated trunks from their static equilibrium, fused-cg (the CUDA
 default's algorithm, here on the CPU) with the packed rotated rest inverse, relative tolerance
 1e-6; 3 steps to fill the guess's history, then the mean over 20 steps. Iteration counts, not
 times: they hold on any device up to the order of floating-point sums.
@@ -16,7 +16,7 @@ the rotated rest inverse's batch product ("auto") and the inverse stored in the 
 bench_gpu times steps 4-8 or 4-13 after the pull starts (3 warm-up steps).
 
     python scripts/bench_initial_guess.py [--sizes 700 1550] [--dtypes float64 float32]
-        [--scenarios constant sine jumps] [--batch B] [--warmup 3] [--history 8] [--equilibrium-cache .gpu/eq]
+        [--scenarios constant sine jumps] [--batch B] [--warmup 3] [--history 8] [--equilibrium-cache out/eq]
 """
 from __future__ import annotations
 
@@ -25,9 +25,10 @@ import argparse
 import numpy as np
 
 import warpsoft as ws
-from warpsoft.batch import batch
+from warpsoft.sim.batch import batch
+from warpsoft.solvers import FusedCG, ProjectionGuess, RotatedRestInverse
 
-from bench_gpu import equilibrium_positions, robot_for
+from _common import equilibrium_positions, robot_for
 
 GUESSES = ("zero", "previous", "linear", "quadratic", "projection")
 
@@ -50,14 +51,14 @@ def tensions(scenario, num_cables, step, dt=0.01, robots=1):
 
 def iterations_per_step(robot, q_eq, dtype, guess, steps=20, warmup=3, tol=1e-6, scenario="constant", robots=1,
                         history=8):
-    opts = dict(preconditioner_product="packed")
+    pre = RotatedRestInverse(product="packed")
     if robots > 1:  # bench_gpu's batch default: the batch product, the inverse stored in the state's type
         robot, layout = batch([robot] * robots)
         q_eq = layout.join([q_eq] * robots)
-        opts = dict(preconditioner_product="auto", preconditioner_storage=dtype)
-    sim = ws.Simulator(robot, dt=0.01, dtype=dtype, linear_solver="fused-cg", tol=tol,
-                       preconditioner="rotated-rest-inverse", initial_guess=guess, guess_history=history,
-                       initial_positions=q_eq, **opts)
+        pre = RotatedRestInverse(product="auto", storage=dtype)
+    guess = ProjectionGuess(history) if guess == "projection" else guess
+    sim = ws.Simulator(robot, dt=0.01, dtype=dtype, linear_solver=FusedCG(preconditioner=pre, guess=guess, tol=tol),
+                       initial_positions=q_eq)
     for k in range(warmup):
         sim.step(tensions(scenario, robot.num_cables, k, robots=robots))
     i0 = sim.solver.total_iterations
@@ -75,7 +76,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1, help="robots in one block-diagonal system")
     ap.add_argument("--scenarios", nargs="*", default=["constant"], choices=["constant", "sine", "jumps"])
     ap.add_argument("--guesses", nargs="*", default=list(GUESSES), choices=list(GUESSES))
-    ap.add_argument("--history", type=int, default=8, help="the solutions the projection keeps (guess_history)")
+    ap.add_argument("--history", type=int, default=8, help="the solutions the projection keeps (ProjectionGuess history)")
     ap.add_argument("--equilibrium-cache", default=None)
     a = ap.parse_args(argv)
     print(f"# CG iterations per step, mean over steps {a.warmup + 1}-{a.warmup + a.steps}, batch of {a.batch}, "

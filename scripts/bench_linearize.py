@@ -18,9 +18,9 @@ import numpy as np
 import warp as wp
 
 import warpsoft as ws
-from warpsoft.snapshots import chirp, step_release
+from warpsoft.reduction.snapshots import chirp, step_release
 
-from bench_step import generated_trunk as make_robot  # the same trunk scene as the step benchmark
+from _common import generated_trunk as make_robot  # the same trunk scene as the step benchmark
 
 
 def main(argv=None):

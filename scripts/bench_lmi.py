@@ -1,4 +1,4 @@
-"""Benchmark: the direct full-size LMI (37) against the exact reduced method (warpsoft.lmi).
+"""Benchmark: the direct full-size LMI (37) against the exact reduced method (warpsoft.control.lmi).
 
 Part 1 (scaling curve): the largest certified rate lambda* of Theorem 2 on mass-spring chains of
 2n = 100, 200, 400 states (m = 8 tendons, r = 3 + 3), by the direct 2n x 2n SDP (cvxpy; CVXOPT
@@ -31,8 +31,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 
-from warpsoft import lmi  # noqa: E402
-from warpsoft.controller import choose_eps, design_controller, lqr_gain  # noqa: E402
+from warpsoft.control import lmi
+from warpsoft.control.design import choose_eps, design_controller, lqr_gain  # noqa: E402
 
 
 def _timed(f, *a, **k):
@@ -62,7 +62,7 @@ def load_model(path):
     lin = types.SimpleNamespace(**mats, n=mats["M"].shape[0], m=mats["H"].shape[0])
     proj = None
     if all(k in z for k in ("Vv", "Vd")):
-        from lmi_systems import make_proj
+        from _systems import make_proj
         proj = make_proj(z["Vv"], z["Vd"], z["Wv"] if "Wv" in z else None,
                          z["Wd"] if "Wd" in z else None)
     return lin, proj
@@ -134,7 +134,7 @@ def bench_model(lin, proj, eps=None, backoff=0.9, margin=0.05, lqr=True, verbose
 
 
 def part1(sizes, repeats, solver, full_max):
-    from lmi_systems import pod_like_basis, spring_chain
+    from _systems import pod_like_basis, spring_chain
     import cvxpy  # noqa: F401
     print(f"direct full-size LMI ({solver}) vs the reduced method; medians of {repeats} runs")
     hdr = (f"{'2n':>5} {'full SDP [s]':>12} {'lambda* full':>14} {'reduced [s]':>12} "
@@ -187,8 +187,8 @@ def main(argv=None):
         return
     if args.trunk:
         import warpsoft as ws
-        from bench_step import generated_trunk
-        from warpsoft.snapshots import chirp, step_release
+        from _common import generated_trunk
+        from warpsoft.reduction.snapshots import chirp, step_release
         robot = generated_trunk(args.trunk)
         lin = robot.linearize()
         m = robot.num_cables
@@ -200,12 +200,12 @@ def main(argv=None):
     elif args.model:
         lin, proj = load_model(args.model)
     else:
-        from lmi_systems import tet_beam
+        from _systems import tet_beam
         nx, ny, nz = args.beam
         lin = tet_beam(nx, ny, nz, size=(0.03, 0.03, 0.03 * (nz - 1) / (nx - 1)), m=8, seed=0)
         proj = None
     if proj is None:
-        from lmi_systems import pod_like_basis
+        from _systems import pod_like_basis
         proj = pod_like_basis(lin, 3, 3)
     bench_model(lin, proj, eps=args.eps, lqr=not args.no_lqr)
 

@@ -9,8 +9,8 @@ to a relative residual of 1e-6 with:
 - the rest-shape inverse A_0^{-1};
 - the rotated rest-shape inverse R A_0^{-1} R^T, R one rotation per node (the polar factor of the
   volume-weighted sum of the rotations of its tetrahedra), computed here in numpy, independently
-  of warpsoft.preconditioner, which implements it on the device;
-- two-level (on the device: preconditioner="rotated-two-level"; for batches, whose dense product
+  of warpsoft.solvers.preconditioners, which implements it on the device;
+- two-level (on the device: warpsoft.solvers.experimental.RotatedTwoLevel; for batches, whose dense product
   costs 2 n^2 flops per robot and iteration): block Jacobi of A plus a rotated coarse correction on the k lowest
   eigenvectors V of A_0, M = D^{-1} + R V Lambda^{-1} V^T R^T, 4 n k + 15 n flops per iteration.
 
@@ -23,31 +23,10 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 import warpsoft as ws
 
-from bench_step import generated_trunk
-
-
-MAX_ITERATIONS = 5000
-
-
-def cg_iterations(A, b, apply, maxiter=MAX_ITERATIONS):
-    """Iterations of scipy's CG with the preconditioner `apply` to a relative residual of 1e-6
-    (maxiter if it stops there unconverged)."""
-    count = [0]
-    M = spla.LinearOperator(A.shape, matvec=apply)
-    spla.cg(A, b, rtol=1e-6, atol=0.0, maxiter=maxiter, M=M, callback=lambda _: count.__setitem__(0, count[0] + 1))
-    return count[0]
-
-
-def nodal_rotations(robot, element_rotations):
-    acc = np.zeros((robot.num_nodes, 3, 3))
-    for j in range(4):
-        np.add.at(acc, robot.mesh.tets[:, j], element_rotations * robot.volumes[:, None, None])
-    U, _, Vt = np.linalg.svd(acc)
-    return U @ Vt
+from _common import cg_iterations, generated_trunk, nodal_rotations
 
 
 def main(argv=None):
@@ -63,7 +42,7 @@ def main(argv=None):
     sim = ws.Simulator(robot, dt=h, linear_solver="scipy-direct", initial_positions=eq.positions)
     s, m = sim.solver, sim.model
     s.assemble(m.X, sim.state.v, m.X, sim.control.tensions, h, first=True)
-    A_rest = s._scipy_matrix().toarray()
+    A_rest = s.step_matrix().toarray()
     A_rest_inv = np.linalg.inv(A_rest)
     lam, vec = np.linalg.eigh(A_rest)  # ascending: the soft modes first
     u = np.zeros(robot.num_cables)
@@ -81,7 +60,7 @@ def main(argv=None):
         sim.step(u if i < 40 else np.zeros_like(u))
         if i not in (0, 10, 20, 39, 45, 59):
             continue
-        A = s._scipy_matrix().tocsr()
+        A = s.step_matrix().tocsr()
         b = s.rhs.numpy().ravel().copy()
         if lagged is None:
             lagged = np.linalg.inv(A.toarray())

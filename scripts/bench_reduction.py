@@ -17,9 +17,9 @@ import time
 import numpy as np
 
 import warpsoft as ws
-from warpsoft.snapshots import chirp, step_release
+from warpsoft.reduction.snapshots import chirp, step_release
 
-from bench_step import generated_trunk as trunk_robot
+from _common import generated_trunk as trunk_robot
 
 
 def main(argv=None):

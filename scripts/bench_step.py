@@ -2,7 +2,7 @@
 
 Cases: the shared SoftRobots trunk (709 nodes, 1972 tets, its 8 cables under
 tension; needs ../shared) and the generated paper-size trunk
-(ws.meshes.trunk(preset="paper"), ~1550 nodes, 8 cables), each started from its
+(ws.trunk_robot(preset="paper"), ~1550 nodes, 8 cables), each started from its
 static equilibrium, on every linear solver of the device. Prints a table;
 `--markdown` prints rows for BENCHMARKS.md.
 
@@ -11,60 +11,28 @@ static equilibrium, on every linear solver of the device. Prints a table;
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import warp as wp
 
 import warpsoft as ws
+from warpsoft.solvers import make
 
-# ../shared beside the repository (as CI has it), or WARPSOFT_SHARED
-SHARED = Path(os.environ.get("WARPSOFT_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "meshes" / "softrobots-trunk"
-
-
-def shared_trunk():
-    mesh = ws.TetMesh.load(SHARED / "trunk.vtk", scale=1e-3)
-    robot = ws.SoftRobot(mesh, ws.Material(450e3, 0.45, 1080.0), rayleigh_mass=0.1, rayleigh_stiffness=0.1,
-                         gravity=(0, -9.81, 0), mass="uniform", total_mass=0.042)
-    robot.fix_box((-0.02, -0.02, 0.0), (0.02, 0.02, 0.02))
-    for name, c in json.loads((SHARED / "trunk_cables.json").read_text()).items():
-        robot.add_cable(np.asarray(c["all_points"])[c["indices_used"]] * 1e-3, name=name)
-    return robot
+from _common import SHARED, generated_trunk, have_shared, shared_trunk, time_steps
 
 
-def generated_trunk(preset="softrobots", resolution=None):
-    """The generated trunk with the SoftRobots scene's material, damping, base and cables."""
-    mesh = ws.meshes.trunk(preset=preset) if resolution is None else ws.meshes.trunk(resolution=tuple(resolution))
-    robot = ws.SoftRobot(mesh, ws.Material(450e3, 0.45, 1080.0), rayleigh_mass=0.1, rayleigh_stiffness=0.1,
-                         gravity=(0, -9.81, 0))
-    robot.fix_box((-0.02, -0.02, 0.0), (0.02, 0.02, 0.02))
-    for name, pts in ws.meshes.trunk_cables(mesh):
-        robot.add_cable(pts, name=name)
-    return robot
-
-
-def time_steps(sim, u, steps):
-    """Median wall time of one step [s] (device synchronised), CG iterations and factorisations per step."""
-    s = sim.solver
-    it0, f0 = s.total_iterations, s.factorizations
-    times = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        sim.step(u)
-        wp.synchronize_device(sim.device)
-        times.append(time.perf_counter() - t)
-    return float(np.median(times)), (s.total_iterations - it0) / steps, (s.factorizations - f0) / steps
+def tol_label(tol):
+    return "exact" if tol is None else f"{tol:.0e}"
 
 
 def bench(robot, eq, device, dtype, solver, steps, tol):
     u = np.full(robot.num_cables, 0.05)
     u[0] = 0.3
-    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver=solver, tol=tol,
+    linear = make(solver, device) if tol is None else make(solver, device, tol=tol)
+    sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver=linear,
                        initial_positions=eq.positions)
     sim.run(0.05, tensions=u)  # warm-up: kernel compilation, first factorisation
     sec, its, lus = time_steps(sim, u, steps)
@@ -81,20 +49,20 @@ def main(argv=None):
     a = ap.parse_args(argv)
     solvers = ["scipy-lagged-lu", "scipy-direct", "scipy-cg"] if a.device == "cpu" else ["warp-cg"]
     cases = []
-    if (SHARED / "trunk.vtk").exists():
+    if have_shared():
         cases.append(("SoftRobots trunk (shared)", shared_trunk))
     else:
         print(f"# {SHARED} not found: skipping the shared trunk", file=sys.stderr)
     cases.append(("generated trunk, preset 'paper'", lambda: generated_trunk("paper")))
     rows = []
-    for name, make in cases:
-        robot = make()
+    for name, build in cases:
+        robot = build()
         eq = robot.equilibrium()
         for solver in solvers:
             r = bench(robot, eq, a.device, a.dtype, solver, a.steps, a.tol)
             rows.append((name, robot.num_nodes, robot.mesh.num_tets, solver, r))
             print(f"{name:34s} {robot.num_nodes:6d} nodes {robot.mesh.num_tets:6d} tets  {solver:16s} "
-                  f"{r['ms']:8.2f} ms/step  tol {r['tol']:.0e}  {r['iterations']:7.1f} it/step  "
+                  f"{r['ms']:8.2f} ms/step  tol {tol_label(r['tol'])}  {r['iterations']:7.1f} it/step  "
                   f"{r['factorizations']:.2f} LU/step", flush=True)
     if a.markdown:
         print(f"\n{time.strftime('%Y-%m-%d')}, {platform.processor() or platform.machine()}, "
@@ -102,7 +70,7 @@ def main(argv=None):
         print("| mesh | nodes | tets | solver | ms/step | tol | CG it/step | LU/step |")
         print("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for name, n, t, solver, r in rows:
-            print(f"| {name} | {n} | {t} | {solver} | {r['ms']:.2f} | {r['tol']:.0e} | {r['iterations']:.1f} | "
+            print(f"| {name} | {n} | {t} | {solver} | {r['ms']:.2f} | {tol_label(r['tol'])} | {r['iterations']:.1f} | "
                   f"{r['factorizations']:.2f} |")
 
 

@@ -1,20 +1,20 @@
 """CG iterations of block Jacobi and of the rotated two-level preconditioner on the large trunks
 (CPU, scipy), where the dense rotated rest inverse is too big and block Jacobi is the fallback.
 
-The generated trunk (a bench_gpu size key) starts at its static equilibrium and cable 0 pulls with
+The generated trunk (a size key of scripts/_common.py RESOLUTIONS) starts at its static equilibrium and cable 0 pulls with
 `--tension` N (dt = 0.01 s, the CPU's lagged-LU solver steps it). At steps 0, 20 and 39 the step
 matrix A and right-hand side b are taken and A x = b is solved by scipy's CG to 1e-6 with
 - block Jacobi (the 3x3 diagonal blocks of A);
 - the two-level preconditioner D^{-1} + R V Lambda^{-1} V^T R^T, V, Lambda the k softest
   eigenpairs of the rest-shape matrix A_0 (scipy eigsh) and R the nodal rotations, written out
-  here in numpy and scipy, independently of warpsoft.preconditioner.RotatedTwoLevel;
+  here in numpy and scipy, independently of warpsoft.solvers.experimental.RotatedTwoLevel;
 - with `--rest-inverse`, the rotated rest inverse R A_0^{-1} R^T (the dense inverse, which the
   device gives only robots of up to `dense_max_dofs` DOFs) and, for each `--hodlr LEVELS:TOL`, the
-  same with A_0^{-1} in HODLR form (warpsoft.hodlr, exact bisections: granule 1), whose product
+  same with A_0^{-1} in HODLR form (warpsoft.solvers.experimental.hodlr, exact bisections: granule 1), whose product
   costs the multiply-adds printed as a fraction of the dense n^2. Above `--dense-max-dofs` (the
   100k-tet trunk's dense inverse would take 35 GB) A_0^{-1} is applied by a sparse LU of A_0
   instead, the same operator, and each `--hodlr` tolerance prints only the rank of the first
-  level's off-diagonal block, found by the same randomized range finder (warpsoft.hodlr
+  level's off-diagonal block, found by the same randomized range finder (warpsoft.solvers.experimental.hodlr
   truncated_svd) over sparse solves.
 
     python scripts/bench_two_level.py [--sizes 20k-tets 100k-tets] [--coarse 64 256]
@@ -30,11 +30,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import warpsoft as ws
-from warpsoft.hodlr import hodlr, truncated_svd
-from warpsoft.preconditioner import RotatedRestInverse, rest_matrix
+from warpsoft.solvers.experimental.hodlr import hodlr, truncated_svd
+from warpsoft.solvers.preconditioners import RotatedRestInverse, rest_matrix
 
-from bench_gpu import equilibrium_positions, robot_for
-from bench_preconditioner import MAX_ITERATIONS, cg_iterations, nodal_rotations
+from _common import MAX_ITERATIONS, cg_iterations, equilibrium_positions, nodal_rotations, robot_for
 
 
 def main(argv=None):
@@ -78,7 +77,7 @@ def main(argv=None):
             sim.step(u)
             if i not in (0, 20, 39):
                 continue
-            A = s._scipy_matrix().tocsr()
+            A = s.step_matrix().tocsr()
             b = s.rhs.numpy().ravel().copy()
             Rb = sp.block_diag(list(nodal_rotations(robot, s.rot.numpy())), format="csr")
             blocks = np.stack([A[3 * j:3 * j + 3, 3 * j:3 * j + 3].toarray() for j in range(n // 3)])

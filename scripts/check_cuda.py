@@ -1,4 +1,4 @@
-"""CPU/CUDA parity of the trunk simulation (run it through the device tool).
+"""CPU/CUDA parity of the trunk simulation.
 
 The trunk (the shared SoftRobots mesh if found, else the generated one with
 preset "softrobots") is started at its static equilibrium and pulled by cable 0
@@ -12,11 +12,10 @@ also run on the CPU and the device is compared with that too.
 
     python scripts/check_cuda.py [--steps 100] [--tol64 1e-14] [--tol32 1e-6] [--solvers warp-cg fused-cg]
 
-`--cpu-cache DIR` keeps the CPU runs' final positions there (one .npy per solver, dtype, tolerance
-and step count) and reads them back when present: run it once on a CPU with `--device cpu` to fill
-DIR, then carry DIR to the GPU machine, so that its time goes to the device runs (the CPU runs,
-with their kernel compilation, took more than 95 s there). The table's header says where the CPU
-figures come from.
+`--cpu-cache DIR` keeps the CPU runs' final positions there (one .npz per solver, dtype, tolerance
+and step count) and reads them back when present: run it once with `--device cpu` to fill DIR,
+then pass the same DIR to the CUDA run, which then skips the CPU runs. The table's header says
+where the CPU figures come from.
 """
 from __future__ import annotations
 
@@ -28,7 +27,9 @@ import numpy as np
 import warp as wp
 
 import warpsoft as ws
-from bench_step import SHARED, generated_trunk, shared_trunk
+from warpsoft.solvers import make
+
+from _common import generated_trunk, have_shared, shared_trunk
 
 
 def main(argv=None):
@@ -43,14 +44,15 @@ def main(argv=None):
     ap.add_argument("--cpu-cache", default=None, help="read (or write) the CPU runs' final positions here")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
-    robot = shared_trunk() if (SHARED / "trunk.vtk").exists() else generated_trunk("softrobots")
+    robot = shared_trunk() if have_shared() else generated_trunk("softrobots")
     eq = robot.equilibrium()
     u = np.zeros(robot.num_cables)
     u[0] = 0.3
     dur = a.steps * 0.01
 
     def run(device, dtype, solver, tol):
-        sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver=solver, tol=tol,
+        linear = make(solver, device) if tol is None else make(solver, device, tol=tol)
+        sim = ws.Simulator(robot, dt=0.01, device=device, dtype=dtype, linear_solver=linear,
                            initial_positions=eq.positions)
         t = time.perf_counter()
         tr = sim.run(dur, tensions=u, record_every=a.steps)
@@ -84,7 +86,7 @@ def main(argv=None):
 
     ref, t_ref, cpu_machine = run_cpu("float64", "scipy-direct", None)
     disp = np.linalg.norm(ref - eq.positions)
-    # each row is printed as it comes, so a run cut off by a time limit keeps what it did
+    # each row is printed as it comes
     print(f"trunk: {robot.num_nodes} nodes, {robot.mesh.num_tets} tets; {a.steps} steps from the equilibrium, "
           f"cable 0 at 0.3 N; CPU reference (scipy LU) {t_ref:.1f} s, run on {cpu_machine}; "
           f"device {wp.get_device(a.device).name}")

@@ -6,11 +6,13 @@ static equilibrium, 0.05 N per cable) is run three times per preconditioner whil
 `wp.launch` and recorded `wp.Launch` is counted; launches per CG iteration = the difference of
 two counts over the difference of their iteration counts where those differ, and the
 launches / iterations ratio is printed beside. fused-cg runs with one iteration per test of its
-loop (cg_unroll=1), so that every iteration is a counted one.
+loop (FusedCG unroll=1), so that every iteration is a counted one.
 
     python scripts/count_launches.py
 """
 from __future__ import annotations
+
+import argparse
 
 import numpy as np
 import warp as wp
@@ -18,7 +20,10 @@ import warp._src.context as ctx
 
 import warpsoft as ws
 
-from bench_step import generated_trunk
+from warpsoft.solvers import BlockJacobi, FusedCG, RotatedRestInverse, WarpCG
+from warpsoft.solvers.experimental import RotatedTwoLevel
+
+from _common import generated_trunk
 
 
 def count_step(sim):
@@ -46,16 +51,20 @@ def count_step(sim):
         ctx.Launch.launch = recorded
 
 
-def main():
+def main(argv=None):
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
     robot = generated_trunk(resolution=(2, 8, 6))
     q = robot.equilibrium().positions
     u = np.full(robot.num_cables, 0.05)
     print("| solver | preconditioner | (CG iterations, launches) of 3 steps | launches per iteration |")
     print("| --- | --- | --- | --- |")
-    preconditioners = ("block-jacobi", "rotated-rest-inverse", "rotated-two-level")
-    for solver, pre in [(s, p) for s in ("warp-cg", "fused-cg") for p in preconditioners]:
-        sim = ws.Simulator(robot, dt=0.01, linear_solver=solver, preconditioner=pre, tol=1e-6,
-                           initial_positions=q, graph=False, cg_unroll=1)
+    preconditioners = {"block-jacobi": BlockJacobi, "rotated-rest-inverse": RotatedRestInverse,
+                       "rotated-two-level": RotatedTwoLevel}
+    solvers = {"warp-cg": lambda p: WarpCG(preconditioner=p, tol=1e-6),
+               "fused-cg": lambda p: FusedCG(preconditioner=p, tol=1e-6, unroll=1)}
+    for solver, pre in [(s, p) for s in solvers for p in preconditioners]:
+        sim = ws.Simulator(robot, dt=0.01, linear_solver=solvers[solver](preconditioners[pre]()),
+                           initial_positions=q, graph=False)
         for _ in range(2):
             sim.step(u)
         rows = [count_step(sim) for _ in range(3)]
