@@ -12,7 +12,6 @@ from their own folder, and never each other).
 from __future__ import annotations
 
 import os
-import pathlib
 import time
 from pathlib import Path
 
@@ -61,7 +60,7 @@ def equilibrium_positions(robot, key, cache_dir):
     """The robot's static equilibrium positions [m], read from `cache_dir`/equilibrium-<key>.npy when
     a file there has the robot's shape (the 100k-tet trunk's Newton solve takes minutes on the host),
     else solved and written there."""
-    path = None if cache_dir is None else pathlib.Path(cache_dir) / f"equilibrium-{key}.npy"
+    path = None if cache_dir is None else Path(cache_dir) / f"equilibrium-{key}.npy"
     if path is not None and path.exists():
         q = np.load(path)
         if q.shape == (robot.num_nodes, 3):

@@ -83,10 +83,9 @@ class ImplicitEuler:
         self.last_iterations = 0
         self._host_iterations = 0
         self._host_unconverged = 0
-        self.preconditioner = None  # the bound preconditioner of a device solver, built by prepare(h)
         self.assembly = assembly.bind(self) if assembly is not None else None
         self.linear = as_linear_solver(linear_solver, dev).bind(self)
-        guess = resolve_guess(self.linear.guess, model.dtype) if self.linear.guess is not None else None
+        guess = resolve_guess(self.linear.guess, model.dtype)  # None for the solvers that take none
         self.initial_guess = None if guess is None else (PROJECTION if isinstance(guess, ProjectionGuess) else guess)
         self.dv_1, self.dv_2 = z(), z()  # the solutions of the two steps before the last (polynomial guesses)
         self.guess = None  # the projector of a ProjectionGuess
@@ -107,6 +106,15 @@ class ImplicitEuler:
     @property
     def max_iterations(self):
         return self.linear.max_iterations
+
+    @property
+    def preconditioner(self):
+        """The device solver's bound preconditioner (built by prepare(h)), or None."""
+        return getattr(getattr(self, "linear", None), "preconditioner", None)
+
+    @preconditioner.setter
+    def preconditioner(self, bound):
+        self.linear.preconditioner = bound
 
     @property
     def factorizations(self) -> int:

@@ -24,6 +24,7 @@ default leans on a factorisation and the device one on a rotation-corrected dens
 from __future__ import annotations
 
 import copy
+import inspect
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -65,13 +66,14 @@ class _Solver:
     guess = None  # the direct solves overwrite dv without reading it: no guess to make
     tol = None
     max_iterations = None
+    default_tol = None  # {dtype: tol} where an iterative solve's tol=None stands for a default
 
     def bind(self, integrator):
         """A copy of these options bound to `integrator` (an ImplicitEuler), its scratch made."""
         bound = copy.copy(self)
         bound.integrator = integrator
-        if bound.tol is None and hasattr(type(self), "default_tol"):
-            bound.tol = 1e-8 if integrator.model.dtype == "float64" else 1e-5
+        if bound.tol is None and self.default_tol is not None:
+            bound.tol = self.default_tol[integrator.model.dtype]
         bound._setup()
         return bound
 
@@ -94,6 +96,10 @@ class _Solver:
 
     def options(self):
         return {}
+
+
+#: the relative tolerance of an iterative solve given tol=None, per dtype of the state
+ITERATIVE_TOL = {"float64": 1e-8, "float32": 1e-5}
 
 
 def _check_tol(tol, max_iterations):
@@ -122,8 +128,9 @@ class _HostSolver(_Solver):
         if device_side or b is not None or x is not None:
             raise ModelError(f"{self.name} solves on the host: no device-side solve")
         integ = self.integrator
-        xs, its = self.solve_many([integ.rhs.numpy().ravel().astype(np.float64)],
-                                  x0=integ.dv.numpy().ravel().astype(np.float64))
+        # the solvers that take a guess start from dv (the integrator wrote it there); the others overwrite it
+        x0 = None if self.guess is None else integ.dv.numpy().ravel().astype(np.float64)
+        xs, its = self.solve_many([integ.rhs.numpy().ravel().astype(np.float64)], x0=x0)
         integ.dv.assign(xs[0].reshape(-1, 3).astype(integ.model.np_dtype))
         return its
 
@@ -149,7 +156,7 @@ class LaggedLU(_HostSolver):
     """
 
     name = "scipy-lagged-lu"
-    default_tol = True
+    default_tol = ITERATIVE_TOL
 
     def __init__(self, refactor_iterations=20, tol=None):
         if int(refactor_iterations) < 1:
@@ -200,7 +207,7 @@ class ScipyCG(_HostSolver):
     """
 
     name = "scipy-cg"
-    default_tol = True
+    default_tol = ITERATIVE_TOL
 
     def __init__(self, tol=None, max_iterations=20000, guess="auto"):
         _check_tol(tol, max_iterations)
@@ -237,7 +244,7 @@ class _DeviceCG(_Solver):
     """Options shared by the device CG solvers."""
 
     on_device = True
-    default_tol = True
+    default_tol = ITERATIVE_TOL
 
     def __init__(self, preconditioner="auto", tol=None, max_iterations=20000, guess="auto"):
         _check_tol(tol, max_iterations)
@@ -260,9 +267,7 @@ class _DeviceCG(_Solver):
         if p is not None and getattr(p, "h", h) == h:
             return
         self.preconditioner = None  # not refreshed by the rest-shape assembly the new one makes
-        self.integrator.preconditioner = None
         self.preconditioner = self.spec.build(self.integrator, h)
-        self.integrator.preconditioner = self.preconditioner
         self._reset()
 
     def _reset(self):
@@ -410,11 +415,10 @@ def make(name="auto", device=None, **options) -> LinearSolver:
     cls = LINEAR_SOLVERS[name]
     if cls is Direct:  # exact: a tolerance (as for the solvers it stands in for in a comparison) is moot
         options.pop("tol", None)
-    try:
-        return cls(**options)
-    except TypeError as exc:
-        raise ModelError(f"{cls.__name__} takes {cls.__init__.__code__.co_varnames[1:cls.__init__.__code__.co_argcount]}"
-                         f"; got {sorted(options)} ({exc})") from None
+    unknown = sorted(set(options) - set(inspect.signature(cls).parameters))
+    if unknown:
+        raise ModelError(f"{cls.__name__} takes {tuple(inspect.signature(cls).parameters)}; got {unknown}")
+    return cls(**options)
 
 
 def as_linear_solver(spec, device) -> LinearSolver:

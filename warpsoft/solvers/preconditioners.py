@@ -222,6 +222,8 @@ class RotatedRestInverse(_Options):
     name = "rotated-rest-inverse"
     fused_PB = fused_YB = None
     products = DENSE_PRODUCTS
+    # the packed kernel's variants (warpsoft.solvers.experimental.StagedPackedRestInverse sets them)
+    packed_group, packed_stage_x = 1, False
 
     def __init__(self, *, storage="float32", product="auto", robots_per_thread=None, tile=(64, 64, 32),
                  gemm_min_robots=64, block_dim=128, packed_block=32):
@@ -319,13 +321,16 @@ class RotatedRestInverse(_Options):
         """Called once the row-layout buffers exist (gemm_rows, t2_rows, gemm_cast)."""
 
     def _packed_kernel(self, scalar, pscalar, RB, T):
-        return packed_symmetric_kernel(scalar, pscalar, RB, T)
+        return packed_symmetric_kernel(scalar, pscalar, RB, T, self.packed_stage_x, self.packed_group)
 
     def _packed_launch(self, n, S, F, tol_sq, cg_step):
-        m, T = self.model, self.packed_block
-        wp.launch(self.packed, (self.block_row.shape[0], self.groups, T), block_dim=T, device=m.device,
-                  inputs=[self.P, self.block_row, self.block_col, self.t1, n, self.groups, self.num_robots,
-                          self.t2_flat, S, F, m.scalar(tol_sq), cg_step])
+        """The packed product: a thread block of packed_group * T threads per packed_group stored
+        blocks and robot group (x staged as its 2D view where packed_stage_x)."""
+        m, T, W = self.model, self.packed_block, self.packed_group
+        wp.launch(self.packed, (-(-self.block_row.shape[0] // W), self.groups, W * T), block_dim=W * T,
+                  device=m.device,
+                  inputs=[self.P, self.block_row, self.block_col, self.t1_2d if self.packed_stage_x else self.t1,
+                          n, self.groups, self.num_robots, self.t2_flat, S, F, m.scalar(tol_sq), cg_step])
 
     def _row_product(self, x, y):
         """y = x A_0^{-1} for the robots' rows x (B x n, the storage type)."""

@@ -306,7 +306,7 @@ class HODLRRestInverse(RotatedRestInverse):
 
     def _row_product(self, x, y):
         """y = x H, every piece adding into y (and T) by tile atomics."""
-        m, (tm, tn, tk) = self.model, self.tile
+        m, (tm, tn, _) = self.model, self.tile
         xo, yo = x, y
         if self.hodlr_order is not None:  # into the form's DOF order and back
             order, inverse, x, y, gather = self.hodlr_perm

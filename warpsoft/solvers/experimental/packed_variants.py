@@ -8,16 +8,14 @@ kernels/preconditioner_products.py packed_symmetric_kernel), not yet measured on
 """
 from __future__ import annotations
 
-import warp as wp
-
 from warpsoft.errors import ModelError
-from warpsoft.kernels.preconditioner_products import packed_symmetric_kernel
 from warpsoft.solvers.preconditioners import RotatedRestInverse
 
 
 class StagedPackedRestInverse(RotatedRestInverse):
     """RotatedRestInverse(product="packed") with the packed kernel's `stage_x` and
-    `blocks_per_group` options (see the module docstring); the other options as there."""
+    `blocks_per_group` options (see the module docstring; the base class's kernel and launch take
+    them from `packed_stage_x` and `packed_group`); the other options as there."""
 
     def __init__(self, *, stage_x=False, blocks_per_group=1, **options):
         super().__init__(**{"product": "packed", **options})
@@ -28,13 +26,3 @@ class StagedPackedRestInverse(RotatedRestInverse):
 
     def options(self):
         return dict(super().options(), stage_x=self.packed_stage_x, blocks_per_group=self.packed_group)
-
-    def _packed_kernel(self, scalar, pscalar, RB, T):
-        return packed_symmetric_kernel(scalar, pscalar, RB, T, self.packed_stage_x, self.packed_group)
-
-    def _packed_launch(self, n, S, F, tol_sq, cg_step):
-        m, T, W = self.model, self.packed_block, self.packed_group
-        wp.launch(self.packed, (-(-self.block_row.shape[0] // W), self.groups, W * T), block_dim=W * T,
-                  device=m.device,
-                  inputs=[self.P, self.block_row, self.block_col, self.t1_2d if self.packed_stage_x else self.t1,
-                          n, self.groups, self.num_robots, self.t2_flat, S, F, m.scalar(tol_sq), cg_step])
