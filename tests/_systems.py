@@ -67,11 +67,12 @@ def exact(device):
 
 
 # ----------------------------------------------------------------------------- beam robots
-def beam(young=3e5, cells=(8, 2, 2), length=0.05):
-    """The preconditioner / CG tests' cantilever beam with one pulling cable along its top."""
+def beam(young=3e5, cells=(8, 2, 2), length=0.05, poisson=0.45, rayleigh=(0.1, 0.05)):
+    """The preconditioner / CG tests' cantilever beam with one pulling cable along its top
+    (`rayleigh`: the damping's (mass, stiffness) coefficients)."""
     mesh = ws.mesh.beam(size=(length, 0.01, 0.01), cells=cells)
-    robot = ws.SoftRobot(mesh, ws.Material(young, 0.45, 1000.0), rayleigh_mass=0.1, rayleigh_stiffness=0.05,
-                         gravity=(0.0, -9.81, 0.0))
+    robot = ws.SoftRobot(mesh, ws.Material(young, poisson, 1000.0), rayleigh_mass=rayleigh[0],
+                         rayleigh_stiffness=rayleigh[1], gravity=(0.0, -9.81, 0.0))
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
     robot.add_cable([[-0.01, 0.008, 0.005], [0.3 * length, 0.008, 0.005], [length, 0.008, 0.005]],
                     pull_point=True, name="top")
@@ -79,14 +80,8 @@ def beam(young=3e5, cells=(8, 2, 2), length=0.05):
 
 
 def batch_beam(young, cells, length=0.05):
-    """The batch tests' beam (test_batch's `beam`): another material and damping than `beam`."""
-    mesh = ws.mesh.beam(size=(length, 0.01, 0.01), cells=cells)
-    robot = ws.SoftRobot(mesh, ws.Material(young, 0.3, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
-                         gravity=(0.0, -9.81, 0.0))
-    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
-    robot.add_cable([[-0.01, 0.008, 0.005], [0.3 * length, 0.008, 0.005], [length, 0.008, 0.005]],
-                    pull_point=True, name="top")
-    return robot
+    """The batch tests' beam (test_batch's `beam`): `beam` with another material and damping."""
+    return beam(young, cells, length, poisson=0.3, rayleigh=(0.5, 0.01))
 
 
 def batch_robots():

@@ -1,6 +1,5 @@
 """Reduced state feedback as a per-step kernel, and its implicit treatment."""
 import numpy as np
-import pytest
 
 import warpsoft as ws
 from warpsoft.control.feedback import StateFeedback

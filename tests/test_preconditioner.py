@@ -10,7 +10,6 @@ import warp as wp
 
 import warpsoft as ws
 from warpsoft.sim.batch import batch
-from warpsoft.errors import ModelError
 from warpsoft.solvers import AutoPreconditioner, BlockJacobi, FusedCG, RotatedRestInverse, WarpCG, make
 from warpsoft.solvers.experimental import BlasRestInverse, HODLRRestInverse, StagedPackedRestInverse
 

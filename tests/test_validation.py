@@ -63,6 +63,45 @@ def test_simulator_and_solver_errors(mesh):
         ws.Simulator(robot, dt=0.01, linear_solver="magic")
 
 
+def test_solver_options_are_checked_before_any_work(mesh):
+    """Each solver object checks its options where it is made; names with options name the bad ones."""
+    from warpsoft.solvers import FusedCG, LaggedLU, RotatedRestInverse, WarpCG, make
+
+    with pytest.raises(ws.ModelError, match=r"WarpCG takes .*; got \['tols'\]"):
+        make("warp-cg", tols=1e-9)
+    assert make("scipy-direct", tol=1e-12).name == "scipy-direct"  # exact: a tolerance is moot
+    for bad in (lambda: WarpCG(tol=-1.0), lambda: FusedCG(tol=float("nan")), lambda: LaggedLU(tol=2.0)):
+        with pytest.raises(ws.ModelError, match="tol must be a relative residual"):
+            bad()
+    with pytest.raises(ws.ModelError, match="max_iterations must be >= 1"):
+        WarpCG(max_iterations=0)
+    with pytest.raises(ws.ModelError, match="refactor_iterations must be >= 1"):
+        LaggedLU(refactor_iterations=0)
+    with pytest.raises(ws.ModelError, match="matvec must be one of"):
+        FusedCG(matvec="upper")  # the experimental FusedCGUpper only
+    with pytest.raises(ws.ModelError, match="storage must be 'float32' or 'float64'"):
+        RotatedRestInverse(storage="float16")
+    with pytest.raises(ws.ModelError, match="product must be one of"):
+        RotatedRestInverse(product="hodlr")  # the experimental HODLRRestInverse only
+    robot = ws.SoftRobot(mesh, ws.Material(1e5, 0.3, 1000.0))
+    robot.fix_nodes([0])
+    sim = ws.Simulator(robot, dt=0.01)
+    with pytest.raises(ws.ModelError, match=r"configure_solver takes .*; got \['tol'\]"):
+        sim.configure_solver(tol=1e-9)
+
+
+def test_trunk_robot_mass_model_is_explicit():
+    with pytest.raises(ws.ModelError, match="mass='uniform' needs total_mass"):
+        ws.trunk_robot(resolution=(2, 8, 6), mass="uniform")
+    lumped = ws.trunk_robot(resolution=(2, 8, 6))
+    uniform = ws.trunk_robot(resolution=(2, 8, 6), mass="uniform", total_mass=0.042)
+    # the lumped mass is the density times the volume; the uniform one the total asked for
+    assert np.isclose(lumped.lumped_masses.sum(), 1080.0 * lumped.volumes.sum(), rtol=1e-12)
+    assert np.isclose(uniform.lumped_masses.sum(), 0.042, rtol=1e-12)
+    assert np.ptp(uniform.lumped_masses) == 0.0 and np.ptp(lumped.lumped_masses) > 0.0
+    assert lumped.num_cables == 8 and lumped.fixed_mask.any()
+
+
 def test_no_fixed_node_where_one_is_needed(mesh):
     robot = ws.SoftRobot(mesh, ws.Material(1e5, 0.3, 1000.0))
     with pytest.raises(ws.ModelError, match="no node is fixed"):
