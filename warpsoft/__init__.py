@@ -13,9 +13,9 @@ robots) and `cli` sit on top.
 from warpsoft import io, mesh, solvers
 from warpsoft.control.design import Certificate, Controller, choose_eps, design_controller, lqr_gain, open_loop_decay
 from warpsoft.control.feedback import StateFeedback
-from warpsoft.errors import (CertificateFailed, ConvergenceError, InvalidEps, LMIInfeasible, MeshError,
-                             MissingFolderError, ModelError, ReductionError, SimulationError, Undecided,
-                             USDExportError, WarpsoftError)
+from warpsoft.errors import (CertificateFailed, ConvergenceError, FileFormatError, InvalidEps,
+                             InvertedElementsError, LMIInfeasible, MeshError, MissingFolderError, ModelError,
+                             ReductionError, SimulationError, Undecided, USDExportError, WarpsoftError)
 from warpsoft.io import metrics, plots, usd
 from warpsoft.linear.equilibrium import Equilibrium
 from warpsoft.linear.linear_model import LinearModel
@@ -46,5 +46,6 @@ __all__ = [
     # errors
     "WarpsoftError", "MeshError", "ModelError", "SimulationError", "ConvergenceError", "LMIInfeasible",
     "InvalidEps", "Undecided", "CertificateFailed", "ReductionError", "USDExportError", "MissingFolderError",
+    "InvertedElementsError", "FileFormatError",
     "__version__",
 ]

@@ -21,6 +21,20 @@ class SimulationError(WarpsoftError, RuntimeError):
     """A time step produced NaN or ran away."""
 
 
+class InvertedElementsError(SimulationError):
+    """A time step turned tetrahedra inside out (det F <= 0): the state is no longer a body.
+
+    Attributes ``step`` (the step that ended with inverted elements), ``count`` (how many)
+    and ``worst`` (the element of smallest det F) say where.
+    """
+
+    def __init__(self, message, step=None, count=None, worst=None):
+        super().__init__(message)
+        self.step = step
+        self.count = count
+        self.worst = worst
+
+
 class ConvergenceError(WarpsoftError, RuntimeError):
     """An iterative solve (static equilibrium, Newton step) did not converge.
 
@@ -55,6 +69,10 @@ class ReductionError(WarpsoftError, ValueError):
 
 class USDExportError(WarpsoftError, ValueError):
     """The trajectory or the export request cannot be written as USD."""
+
+
+class FileFormatError(WarpsoftError, ValueError):
+    """A file is empty, truncated, corrupt or of another kind than the one asked for."""
 
 
 class MissingFolderError(WarpsoftError, FileNotFoundError):
