@@ -7,11 +7,17 @@ tetrahedra, shape (T, 4) indices into the nodes. It validates what it is given:
   tetrahedron, duplicated tetrahedra and tetrahedra of zero or near-zero volume
   raise :class:`warpsoft.errors.MeshError`, naming the offending nodes/elements
   (the first few indices and the count) and what to do;
+* coincident nodes (two nodes closer than ``coincident_tol`` times the shortest
+  edge at either: a crack, the body would fall apart there) raise MeshError naming
+  the pairs, or with ``merge=True`` are merged into one node (reported);
 * tetrahedra wound the other way (negative signed volume) are re-oriented by
   swapping two of their indices, and nodes that no tetrahedron uses are dropped
   (the tetrahedra renumbered; ``mesh.kept_nodes`` maps new to original node
   indices). Each is counted in ``mesh.report`` and logged at INFO on the
-  ``"warpsoft"`` logger. Elements are never dropped.
+  ``"warpsoft"`` logger. Elements are never dropped;
+* separate pieces (connected components, nodes joined through tetrahedra) are
+  reported; ``mesh.components()`` labels them (an equilibrium or linearisation
+  then needs each piece held by fixed nodes).
 
 Reading and writing go through meshio (``TetMesh.load`` / ``TetMesh.save``);
 closed surfaces are tetrahedralised by ``TetMesh.from_surface`` (see
@@ -20,6 +26,8 @@ closed surfaces are tetrahedralised by ``TetMesh.from_surface`` (see
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 from pathlib import Path
 
@@ -37,6 +45,8 @@ _FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 # Volume of a regular tetrahedron of edge length a is a^3 / (6 sqrt 2).
 _REGULAR = 1.0 / (6.0 * np.sqrt(2.0))
+#: metres per unit of the length units that TetMesh.load and TetMesh.from_surface take
+UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 
 
 def _few(idx, n=8) -> str:
@@ -107,6 +117,13 @@ class TetMesh:
         a_e^3 / (6 sqrt 2))`` with ``a_e`` its longest edge: near-zero volume
         either relative to the mesh's typical element or to its own size (a
         sliver). Default 1e-9.
+    coincident_tol : float
+        Two nodes are coincident when they lie closer than ``coincident_tol``
+        times the shortest edge at either of them (default 1e-6; 0 turns the
+        check off, for a deliberate crack).
+    merge : bool
+        Merge coincident nodes into one (the lowest index; reported) instead of
+        raising MeshError (default False).
 
     Attributes
     ----------
@@ -121,7 +138,8 @@ class TetMesh:
         Free-form information (e.g. the parameters of a generated trunk).
     """
 
-    def __init__(self, nodes, tets, *, validate: bool = True, volume_tol: float = 1e-9):
+    def __init__(self, nodes, tets, *, validate: bool = True, volume_tol: float = 1e-9,
+                 coincident_tol: float = 1e-6, merge: bool = False):
         self.report: list[str] = []
         self.metadata: dict = {}
         nodes = np.array(nodes, dtype=np.float64, copy=True)
@@ -139,8 +157,12 @@ class TetMesh:
             tets_in = as_int
         tets = np.array(tets_in, dtype=np.int64, copy=True)
         self.kept_nodes = np.arange(len(nodes), dtype=np.int64)
+        ctol = float(coincident_tol)
+        if not (np.isfinite(ctol) and 0.0 <= ctol < 1.0):
+            raise MeshError(f"coincident_tol must be a fraction of the local edge length in [0, 1) (0: no check); "
+                            f"got {coincident_tol!r}")
         if validate:
-            nodes, tets = self._validate(nodes, tets, float(volume_tol))
+            nodes, tets = self._validate(nodes, tets, float(volume_tol), ctol, bool(merge))
         nodes.setflags(write=False)
         tets.setflags(write=False)
         self._nodes, self._tets = nodes, tets
@@ -151,7 +173,7 @@ class TetMesh:
         self.report.append(msg)
         log.info(msg)
 
-    def _validate(self, nodes, tets, volume_tol):
+    def _validate(self, nodes, tets, volume_tol, coincident_tol=0.0, merge=False):
         N, T = len(nodes), len(tets)
         bad = np.flatnonzero(~np.all(np.isfinite(nodes), axis=1))
         if bad.size:
@@ -180,16 +202,7 @@ class TetMesh:
                 f"tetrahedra {_few(bad)} repeat a node index (first: element {e} = {tets[e].tolist()}); "
                 "each tetrahedron needs four distinct nodes: remove these elements or fix their connectivity"
             )
-        order = np.lexsort(s.T[::-1])
-        ss = s[order]
-        dup = np.flatnonzero(np.all(ss[1:] == ss[:-1], axis=1))
-        if dup.size:
-            pairs = np.stack([order[dup], order[dup + 1]], axis=1)
-            first = sorted(pairs[0].tolist())
-            raise MeshError(
-                f"tetrahedra {_few(np.unique(pairs[:, 1]))} duplicate other tetrahedra (same four nodes; first: elements "
-                f"{first[0]} and {first[1]} = {tets[first[0]].tolist()}); remove the duplicates"
-            )
+        _check_duplicates(tets)
         vol = signed_volumes(nodes, tets)
         x = nodes[tets]
         longest = np.sqrt(np.max(np.sum((x[:, _EDGES[:, 0]] - x[:, _EDGES[:, 1]]) ** 2, axis=2), axis=1))
@@ -202,6 +215,12 @@ class TetMesh:
                 f"or x the volume of a regular tetrahedron of their longest edge; first: element {e} = {tets[e].tolist()}, "
                 f"V = {vol[e]:.3g} m^3); remove or re-mesh these flat elements (or lower `volume_tol`)"
             )
+        if coincident_tol > 0:
+            tets, merged = _coincident(nodes, tets, coincident_tol, merge)
+            if merged:
+                self._note(merged)
+                _check_duplicates(tets, " after merging coincident nodes")
+                vol = signed_volumes(nodes, tets)
         neg = np.flatnonzero(vol < 0)
         if neg.size:
             tets[neg] = tets[neg][:, [0, 1, 3, 2]]
@@ -219,6 +238,15 @@ class TetMesh:
             self._note(
                 f"dropped {unused.size} of {N} nodes that no tetrahedron uses: original nodes {_few(unused)}; "
                 "mesh.kept_nodes maps the new node indices to the original ones"
+            )
+        k, labels = _components(len(nodes), tets)
+        if k > 1:
+            sizes = np.bincount(labels)
+            self._note(
+                f"the mesh has {k} separate pieces (nodes joined through tetrahedra) of "
+                f"{', '.join(str(int(n)) for n in sizes[:8])}{', ...' if k > 8 else ''} nodes; mesh.components() labels them. Each piece needs fixed nodes of its own for an equilibrium "
+                "or a linearisation; if the pieces should be one body, merge their coincident nodes (merge=True) "
+                "or re-mesh"
             )
         return np.ascontiguousarray(nodes), np.ascontiguousarray(tets)
 
@@ -289,6 +317,11 @@ class TetMesh:
             lrms = np.sqrt(np.mean(self.edge_lengths() ** 2, axis=1))
             return 6.0 * np.sqrt(2.0) * self.volumes() / lrms**3
         return self._cached("quality", f)
+
+    def components(self) -> tuple[int, np.ndarray]:
+        """(k, labels): the number of separate pieces (nodes joined through tetrahedra) and
+        the piece of each node, (N,) int64 in 0..k-1 (pieces numbered by their lowest node)."""
+        return self._cached("components", lambda: _components(self.num_nodes, self._tets))
 
     # ------------------------------------------------------------------ surface
     def surface_triangles(self) -> np.ndarray:
@@ -409,7 +442,7 @@ class TetMesh:
 
     # ------------------------------------------------------------------ I/O
     @classmethod
-    def load(cls, path, scale: float = 1.0, **kw) -> "TetMesh":
+    def load(cls, path, scale: float | None = None, *, units: str | None = None, **kw) -> "TetMesh":
         """Read a volume mesh through meshio (.vtk, .vtu, .msh, .mesh, ...).
 
         All "tetra" cell blocks are taken; triangles, lines and vertices (which
@@ -421,22 +454,48 @@ class TetMesh:
         path : str or Path
         scale : float
             Multiplies the coordinates, e.g. 1e-3 for a file in millimetres.
+        units : {"m", "cm", "mm"}
+            The file's length unit (instead of `scale`): "mm" is scale 1e-3.
+            Neither given: metres (``mesh.metadata["units"]`` says what was assumed).
         **kw
-            Passed to :class:`TetMesh` (``validate``, ``volume_tol``).
+            Passed to :class:`TetMesh` (``validate``, ``volume_tol``, ``coincident_tol``, ``merge``).
+
+        An empty, truncated or corrupt file raises MeshError naming the file (meshio's own
+        exits and errors are caught), never ends the process.
         """
         import meshio
 
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"mesh file {str(path)!r} does not exist")
-        scale = _check_scale(scale)
+        scale, unit_name = _units_scale(scale, units)
+        if path.is_dir():
+            raise MeshError(f"{str(path)!r} is a folder, not a mesh file")
+        if path.stat().st_size == 0:
+            raise MeshError(f"mesh file {str(path)!r} is empty (0 bytes); write the mesh again or pick another file")
+        said = io.StringIO()  # what meshio prints on the way (its reasons for giving up)
         try:
-            m = meshio.read(str(path))
+            with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+                m = meshio.read(str(path))
+        except SystemExit as exc:  # meshio 5.3 calls sys.exit(1) on some empty or truncated files
+            why = "; ".join(line.strip() for line in said.getvalue().splitlines() if line.strip())
+            raise MeshError(
+                f"could not read {str(path)!r} as a volume mesh: meshio gave up on it (exit status {exc.code}"
+                + (f": {why}" if why else "") + "), which it does for an empty, truncated or corrupt file; write "
+                "the mesh again or check the file"
+            ) from None
         except Exception as exc:  # meshio raises a variety of errors
             raise MeshError(
                 f"could not read {str(path)!r} as a volume mesh through meshio ({type(exc).__name__}: {exc}); "
-                "use a .vtk, .vtu, .msh or .mesh file (or a surface through TetMesh.from_surface)"
+                "the file may be truncated or corrupt; use a .vtk, .vtu, .msh or .mesh file (or a surface through "
+                "TetMesh.from_surface)"
             ) from exc
+        if said.getvalue().strip():
+            log.info("meshio reading %s: %s", path, said.getvalue().strip())
+        points = np.asarray(m.points)
+        if points.ndim != 2 or points.shape[0] == 0 or not np.issubdtype(points.dtype, np.number):
+            raise MeshError(f"{str(path)!r} holds no node coordinates (points of shape {points.shape}); "
+                            "the file may be truncated or corrupt")
         blocks = [(c.type, np.asarray(c.data)) for c in m.cells]
         tets = [d for t, d in blocks if t == "tetra"]
         quad = [d[:, :4] for t, d in blocks if t == "tetra10"]
@@ -449,9 +508,14 @@ class TetMesh:
             hint = (" It looks like a surface mesh: tetrahedralise it with TetMesh.from_surface(path, size=...)."
                     if any(t in other for t in ("triangle", "quad", "polygon")) else "")
             raise MeshError(f"{str(path)!r} holds no tetrahedra ({what}).{hint}")
-        all_tets = np.concatenate(tets + quad, axis=0).astype(np.int64)
-        mesh = cls(_pad3(m.points) * scale, all_tets, **kw)
-        notes = [f"read {len(all_tets)} tetrahedra from {str(path)!r}" + (f" (scaled by {scale:g})" if scale != 1.0 else "")]
+        try:
+            all_tets = np.concatenate(tets + quad, axis=0)
+        except ValueError as exc:
+            raise MeshError(f"{str(path)!r}: its tetrahedron blocks cannot be joined ({exc}); the file may be "
+                            "truncated or corrupt") from None
+        mesh = cls(_pad3(points) * scale, all_tets, **kw)
+        notes = [f"read {len(all_tets)} tetrahedra from {str(path)!r}"
+                 + (f" in {unit_name} (scaled by {scale:g})" if scale != 1.0 else "")]
         if quad:
             notes.append(f"reduced {sum(len(q) for q in quad)} quadratic tetrahedra (tetra10) to their corner nodes")
         if other:
@@ -460,6 +524,8 @@ class TetMesh:
             log.info(n)
         mesh.report[:0] = notes
         mesh.metadata["source"] = str(path)
+        mesh.metadata["units"] = unit_name
+        mesh.metadata["scale"] = scale
         return mesh
 
     def save(self, path, file_format: str | None = None, scale: float = 1.0) -> None:
@@ -473,7 +539,8 @@ class TetMesh:
                                   [("tetra", np.asarray(self._tets))], file_format=file_format)
 
     @classmethod
-    def from_surface(cls, path_or_trimesh, size: float, scale: float = 1.0, method: str = "auto", **kw) -> "TetMesh":
+    def from_surface(cls, path_or_trimesh, size: float, scale: float | None = None, method: str = "auto", *,
+                     units: str | None = None, **kw) -> "TetMesh":
         """Tetrahedralise a closed triangulated surface.
 
         Parameters
@@ -484,6 +551,8 @@ class TetMesh:
             Target element edge length [m], after scaling.
         scale : float
             Multiplies the surface coordinates (1e-3 for millimetres).
+        units : {"m", "cm", "mm"}
+            The surface's length unit, instead of `scale` (default metres).
         method : {"auto", "fallback", "wildmeshing", "pytetwild"}
             "auto" uses fTetWild (through wildmeshing or pytetwild) when one is
             installed, else the fallback that needs only numpy/scipy/trimesh.
@@ -493,14 +562,96 @@ class TetMesh:
         """
         from warpsoft.mesh.tetrahedralize import tetrahedralize
 
-        mesh_kw = {k: kw.pop(k) for k in ("volume_tol", "validate") if k in kw}
+        mesh_kw = {k: kw.pop(k) for k in ("volume_tol", "validate", "coincident_tol", "merge") if k in kw}
+        scale, unit_name = _units_scale(scale, units)
         nodes, tets, notes, used = tetrahedralize(path_or_trimesh, size, scale=scale, method=method, **kw)
         mesh = cls(nodes, tets, **mesh_kw)
         for n in notes:
             log.info(n)
         mesh.report[:0] = notes
         mesh.metadata["tetrahedraliser"] = used
+        mesh.metadata["units"] = unit_name
         return mesh
+
+
+def _check_duplicates(tets, when=""):
+    """MeshError for tetrahedra with the same four nodes as others."""
+    s = np.sort(tets, axis=1)
+    order = np.lexsort(s.T[::-1])
+    ss = s[order]
+    dup = np.flatnonzero(np.all(ss[1:] == ss[:-1], axis=1))
+    if dup.size:
+        pairs = np.stack([order[dup], order[dup + 1]], axis=1)
+        first = sorted(pairs[0].tolist())
+        raise MeshError(
+            f"tetrahedra {_few(np.unique(pairs[:, 1]))} duplicate other tetrahedra{when} (same four nodes; first: "
+            f"elements {first[0]} and {first[1]} = {tets[first[0]].tolist()}); remove the duplicates"
+        )
+
+
+def _coincident(nodes, tets, tol, merge):
+    """Find nodes closer than `tol` x the shortest edge at either (both used by tetrahedra).
+
+    Returns (tets, note): with `merge`, tets renumbered onto the lowest node of each group
+    and a note of what was merged (None when nothing was); else MeshError naming the pairs."""
+    from scipy.spatial import cKDTree
+
+    N = len(nodes)
+    a, b = tets[:, _EDGES[:, 0]].ravel(), tets[:, _EDGES[:, 1]].ravel()
+    length = np.linalg.norm(nodes[a] - nodes[b], axis=1)
+    h = np.full(N, np.inf)
+    np.minimum.at(h, a, length)
+    np.minimum.at(h, b, length)
+    used = np.flatnonzero(np.isfinite(h))
+    if used.size < 2:
+        return tets, None
+    radius = tol * float(h[used].max())
+    pairs = cKDTree(nodes[used]).query_pairs(radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return tets, None
+    pairs = np.sort(used[pairs], axis=1)
+    dist = np.linalg.norm(nodes[pairs[:, 0]] - nodes[pairs[:, 1]], axis=1)
+    keep = dist <= tol * np.minimum(h[pairs[:, 0]], h[pairs[:, 1]])
+    pairs, dist = pairs[keep], dist[keep]
+    if len(pairs) == 0:
+        return tets, None
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    pairs, dist = pairs[order], dist[order]
+    i, j = (int(v) for v in pairs[0])
+    if not merge:
+        shown = ", ".join(f"{int(p)}-{int(q)}" for p, q in pairs[:6]) + (", ..." if len(pairs) > 6 else "")
+        raise MeshError(
+            f"{len(pairs)} pair(s) of coincident nodes ({shown}; first: nodes {i} and {j} at {nodes[i].tolist()}, "
+            f"{dist[0]:.3g} m apart, the shortest edge there {min(h[i], h[j]):.3g} m): the elements meeting there use "
+            "different copies of one point, so the body is cut (a crack) there and comes apart in a simulation; pass "
+            "merge=True "
+            "to join them (TetMesh(..., merge=True) or TetMesh.load(path, merge=True)), or coincident_tol=0 to "
+            "keep a deliberate cut"
+        )
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    g = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(N, N))
+    _, lab = connected_components(g, directed=False)
+    rep = np.full(lab.max() + 1, N, dtype=np.int64)
+    np.minimum.at(rep, lab, np.arange(N))
+    remap = rep[lab]
+    gone = np.flatnonzero(remap != np.arange(N))
+    note = (f"merged {gone.size} coincident node(s) {_few(gone)} into nodes {_few(np.unique(remap[gone]))} "
+            f"(closer than {tol:g} x the shortest edge there; first: node {j} into node {i}, {dist[0]:.3g} m apart)")
+    return remap[tets], note
+
+
+def _components(num_nodes, tets):
+    """(k, labels (N,)): connected pieces of the mesh, nodes joined through tetrahedra."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    rows = np.repeat(tets[:, :1], 3, axis=1).ravel()
+    cols = tets[:, 1:].ravel()
+    g = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(num_nodes, num_nodes))
+    k, labels = connected_components(g, directed=False)
+    return int(k), labels.astype(np.int64)
 
 
 def _argbest(dist, minb):
@@ -511,8 +662,25 @@ def _argbest(dist, minb):
     return np.argmax(score, axis=1)
 
 
+def _units_scale(scale, units):
+    """(scale, unit name) from `scale` [m per file unit] or `units` ("m", "cm", "mm")."""
+    if units is not None:
+        if units not in UNITS:
+            raise MeshError(f"units must be one of {sorted(UNITS)} (the file's length unit); got {units!r}")
+        if scale is not None and not np.isclose(_check_scale(scale), UNITS[units]):
+            raise MeshError(f"units={units!r} means scale {UNITS[units]:g}, but scale={scale!r} was given too; "
+                            "give one of them")
+        return UNITS[units], units
+    s = 1.0 if scale is None else _check_scale(scale)
+    name = next((u for u, f in UNITS.items() if np.isclose(s, f, rtol=1e-12, atol=0.0)), f"units of {s:g} m")
+    return s, name
+
+
 def _check_scale(scale) -> float:
-    s = float(scale)
+    try:
+        s = float(scale)
+    except (TypeError, ValueError):
+        s = float("nan")
     if not np.isfinite(s) or s <= 0:
         raise MeshError(f"scale must be a positive finite number (e.g. 1e-3 for millimetres); got {scale!r}")
     return s
