@@ -66,6 +66,20 @@ def total_tangent(robot, q, u0, kind="tangent") -> sp.csr_matrix:
     return K.tocsr()
 
 
+def check_options(*, tol, step_tol, max_iterations, max_halvings):
+    """ModelError for equilibrium options out of range (before any work)."""
+    for name, val in (("tol", tol), ("step_tol", step_tol)):
+        try:
+            ok = np.isfinite(float(val)) and 0.0 < float(val) < 1.0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ModelError(f"equilibrium: {name} must be a relative tolerance in (0, 1); got {val!r}")
+    for name, val in (("max_iterations", max_iterations), ("max_halvings", max_halvings)):
+        if isinstance(val, (bool, np.bool_)) or not isinstance(val, (int, np.integer)) or val < 1:
+            raise ModelError(f"equilibrium: {name} must be an integer >= 1; got {val!r}")
+
+
 def solve_equilibrium(robot, u0=None, *, guess=None, tol=1e-9, step_tol=1e-10, max_iterations=100,
                       max_halvings=30) -> Equilibrium:
     """Solve eq. (2) by Newton with line search from the rest shape (or `guess`).
@@ -82,6 +96,8 @@ def solve_equilibrium(robot, u0=None, *, guess=None, tol=1e-9, step_tol=1e-10, m
     if not robot.fixed_mask.any():
         raise ModelError("equilibrium: no node is fixed, so the stiffness is singular (rigid motions); "
                          "fix the base with robot.fix_box(...) or robot.fix_nodes(...)")
+    check_options(tol=tol, step_tol=step_tol, max_iterations=max_iterations, max_halvings=max_halvings)
+    robot.check_supports("equilibrium")
     u0 = np.zeros(robot.num_cables) if u0 is None else robot.check_tensions(u0, "equilibrium u0")
     free = robot.free_dofs
     q = (robot.mesh.nodes if guess is None else np.asarray(guess, dtype=np.float64)).copy()

@@ -43,6 +43,7 @@ def linearize(robot, u0=None, *, equilibrium: Equilibrium | None = None, output_
     if not robot.fixed_mask.any():
         raise ModelError("linearize: no node is fixed, so K is singular (rigid motions); fix the base first "
                          "(robot.fix_box or robot.fix_nodes)")
+    robot.check_supports("linearize")
     u0 = np.zeros(robot.num_cables) if u0 is None else robot.check_tensions(u0, "linearize u0")
     if equilibrium is None:
         equilibrium = robot.equilibrium(u0, **equilibrium_options)

@@ -112,10 +112,21 @@ def embed_cable(mesh, points, *, name: str, pull_point: bool = False, tolerance=
     Points inside the mesh get their tetrahedron's barycentric weights. A point
     outside is mapped to the nearest tetrahedron and reported; one farther than
     `tolerance` [m] (default: the local element size, i.e. the nearest
-    tetrahedron's edge length) raises ModelError naming the point. With
+    tetrahedron's edge length; >= 0, inf for no limit, NaN refused) raises ModelError naming the point. With
     `pull_point=True` the first point is a fixed point in space (not embedded).
     """
-    pts = np.asarray(points, dtype=np.float64)
+    if tolerance is not None:
+        try:
+            tol = float(tolerance)
+        except (TypeError, ValueError):
+            tol = float("nan")
+        if not tol >= 0.0:  # NaN too: it would turn the distance check off
+            raise ModelError(f"cable {name!r}: tolerance must be a distance >= 0 [m] (how far outside the mesh a routing "
+                             f"point may lie; None: the local element size, inf: no limit); got {tolerance!r}")
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"cable {name!r}: points must be a (k, 3) array of routing points in metres ({exc})") from None
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ModelError(f"cable {name!r}: points must be a (k, 3) array of routing points in metres; got shape {pts.shape}")
     if len(pts) < 2:

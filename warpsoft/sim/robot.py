@@ -6,6 +6,7 @@ immutable device-side `Model`. SI units throughout (m, kg, s, N, Pa).
 from __future__ import annotations
 
 import logging
+import warnings
 
 import numpy as np
 
@@ -16,6 +17,21 @@ from warpsoft.sim.material import Material
 log = logging.getLogger("warpsoft")
 
 MASS_KINDS = ("lumped", "consistent", "uniform")
+
+
+def _is_integer(x) -> bool:
+    """True for an integral number (3, 3.0, np.int64(3)); False for 2.5, NaN, True, strings."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
+        return False
+    try:
+        return float(x) == int(x)
+    except (TypeError, ValueError, OverflowError):
+        return False
+
+
+def _few(idx, n=8) -> str:
+    idx = np.asarray(idx).ravel()
+    return "[" + ", ".join(str(int(i)) for i in idx[:n]) + (", ..." if idx.size > n else "") + f"] ({idx.size} in all)"
 
 
 class SoftRobot:
@@ -32,7 +48,11 @@ class SoftRobot:
             all nodes, to match SOFA scenes).
         total_mass: [kg], required with mass="uniform".
         polar_iterations: Newton refinements of the polar rotation after Warp's
-            SVD (2-3 reach float64 round-off).
+            SVD (2-3 reach float64 round-off), an integer >= 0.
+
+    A robot whose size or mass is implausible for a soft robot (outside 1 mm - 10 m, 1 g - 1 t)
+    gets a warning naming the length unit its mesh was read in (a file in millimetres or
+    centimetres read as metres, say): `TetMesh.load(path, units="mm")` reads it right.
     """
 
     def __init__(self, mesh, material: Material | None = None, *, rayleigh_mass=0.0, rayleigh_stiffness=0.0,
@@ -59,6 +79,9 @@ class SoftRobot:
             raise ModelError("total_mass is only used with mass='uniform'; for the other kinds set the density")
         self.mass_kind = mass
         self.total_mass = None if total_mass is None else float(total_mass)
+        if not _is_integer(polar_iterations) or int(polar_iterations) < 0:
+            raise ModelError(f"polar_iterations must be an integer >= 0 (Newton refinements of the polar rotation; "
+                             f"2-3 reach float64 round-off); got {polar_iterations!r}")
         self.polar_iterations = int(polar_iterations)
         self.volumes = mesh.volumes()
         self.fixed_mask = np.zeros(mesh.num_nodes, dtype=bool)
@@ -67,6 +90,26 @@ class SoftRobot:
         self._frozen = False
         self._host = None
         self.batch_layout = None  # set by warpsoft.sim.batch.batch for a joined robot
+        self._check_plausible()
+
+    def _check_plausible(self):
+        """Warn when the size or the mass is implausible for a soft robot (wrong length units)."""
+        extent = float(np.ptp(self.mesh.nodes, axis=0).max())
+        mass = self.total_mass_kg
+        odd = []
+        if not 1e-3 <= extent <= 10.0:
+            odd.append(f"size {extent:.3g} m (outside 1 mm - 10 m)")
+        if not 1e-3 <= mass <= 1e3:
+            odd.append(f"mass {mass:.3g} kg (outside 1 g - 1 t)")
+        if not odd:
+            return
+        units = getattr(self.mesh, "metadata", {}).get("units", "m")
+        msg = (f"SoftRobot: implausible {' and '.join(odd)} for a soft robot, with the mesh in {units} and density "
+               f"{float(np.mean(self.density)):.4g} kg/m^3; if its file is in millimetres or centimetres, load it "
+               "with TetMesh.load(path, units='mm') or units='cm' (or scale=...); check the density's units too")
+        self.report.append(msg)
+        log.warning(msg)
+        warnings.warn(msg, UserWarning, stacklevel=3)
 
     # ------------------------------------------------------------------ builder
     def _check_mutable(self, what):
@@ -77,14 +120,37 @@ class SoftRobot:
             )
 
     def fix_nodes(self, indices) -> np.ndarray:
-        """Fix the given nodes (zero displacement). Returns the indices."""
+        """Fix the given nodes (zero displacement): integer indices, or a boolean mask of one
+        entry per node. Returns the indices."""
         self._check_mutable("fix_nodes")
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        idx = self._node_indices(indices, "fix_nodes")
         bad = idx[(idx < 0) | (idx >= self.num_nodes)]
         if bad.size:
             raise ModelError(f"fix_nodes: node indices {bad[:5].tolist()} are out of range [0, {self.num_nodes})")
         self.fixed_mask[idx] = True
         return idx
+
+    def _node_indices(self, indices, where) -> np.ndarray:
+        """(k,) int64 node indices from integer indices or an (N,) boolean mask."""
+        a = np.asarray(indices)
+        N = self.num_nodes
+        if a.dtype == bool:
+            if a.shape != (N,):
+                raise ModelError(f"{where}: a boolean mask needs one entry per node, shape ({N},); got shape {a.shape}; "
+                                 "or pass integer node indices")
+            return np.flatnonzero(a).astype(np.int64)
+        a = a.reshape(-1)
+        if a.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        if np.issubdtype(a.dtype, np.integer):
+            return a.astype(np.int64)
+        if np.issubdtype(a.dtype, np.floating):
+            bad = np.flatnonzero(~np.isfinite(a) | (a != np.rint(np.where(np.isfinite(a), a, 0.0))))
+            if bad.size == 0:
+                return np.rint(a).astype(np.int64)
+            raise ModelError(f"{where}: node indices must be integers; got {float(a[bad[0]])!r} at position {int(bad[0])} "
+                             f"({bad.size} non-integer value(s)); pass integer indices or a boolean mask of {N} entries")
+        raise ModelError(f"{where}: node indices must be integers or a boolean mask of {N} entries; got dtype {a.dtype}")
 
     def fix_box(self, lo, hi) -> np.ndarray:
         """Fix every node inside the axis-aligned box [lo, hi] [m]. Returns their indices."""
@@ -215,9 +281,55 @@ class SoftRobot:
 
         return linearize(self, u0=u0, **kwargs)
 
+    def check_supports(self, where="equilibrium"):
+        """ModelError unless the fixed nodes hold every piece of the mesh against every rigid motion
+        (a piece without a fixed node, or held only at one node or along one line, has a singular
+        stiffness: no static equilibrium, no linearisation). Names the piece and the motion."""
+        free = self.free_dofs
+        if free.size == 0:
+            raise ModelError(f"{where}: every node is fixed, so there is no free DOF to solve for; fix only the "
+                             "supported region (robot.fix_box(...) or robot.fix_nodes(...))")
+        k, labels = self.mesh.components()
+        X = self.mesh.nodes
+        for c in range(k):
+            members = np.flatnonzero(labels == c)
+            fixed = members[self.fixed_mask[members]]
+            what = (f"piece {c} of {k} (nodes {_few(members)}, within {np.round(X[members].min(0), 6).tolist()}-"
+                    f"{np.round(X[members].max(0), 6).tolist()} m)" if k > 1 else "the robot")
+            fix_hint = ("fix nodes of that piece too (robot.fix_nodes / robot.fix_box), or join it to the rest (merge "
+                        "coincident nodes with TetMesh(..., merge=True), or re-mesh)" if k > 1 else
+                        "fix at least three nodes not on one line (robot.fix_box(...) over the base)")
+            if fixed.size == 0:
+                raise ModelError(f"{where}: {what} has no fixed node, so it moves freely (6 rigid motions: its stiffness "
+                                 f"is singular); {fix_hint}")
+            p = X[fixed] - X[fixed].mean(axis=0)
+            size = max(float(np.ptp(X[members], axis=0).max()), 1e-300)
+            # u = t + w x p vanishes at every fixed node: A [t; w / size] = 0, A = [I, -[p]_x size]
+            A = np.zeros((3 * fixed.size, 6))
+            A[:, :3] = np.tile(np.eye(3), (fixed.size, 1))
+            px = np.zeros((fixed.size, 3, 3))
+            px[:, 0, 1], px[:, 0, 2], px[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+            px[:, 1, 0], px[:, 2, 0], px[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+            A[:, 3:] = -px.reshape(-1, 3) / size
+            sv = np.linalg.svd(A, compute_uv=False)
+            rank = int(np.sum(sv > 1e-8 * sv[0]))
+            if rank < 6:
+                if np.ptp(p, axis=0).max() <= 1e-8 * size:
+                    how = (f"is held at a single point (fixed node(s) {_few(fixed)}), so it can rotate about it "
+                           f"({6 - rank} rigid motions)")
+                else:
+                    d = np.linalg.svd(p, full_matrices=False)[2][0]
+                    how = (f"is held only by fixed nodes on one line ({_few(fixed)}, along {np.round(d, 4).tolist()}), "
+                           f"so it can rotate about that line ({6 - rank} rigid motion)")
+                raise ModelError(f"{where}: {what} {how}: its stiffness is singular there; {fix_hint}")
+
     def check_tensions(self, u, where="tensions") -> np.ndarray:
         """Validate a tension vector: (m,) finite [N]."""
-        u = np.asarray(u, dtype=np.float64)
+        try:
+            u = np.asarray(u, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f"{where}: expected {self.num_cables} tension(s), one per cable [N], as numbers ({exc})") \
+                from None
         if u.ndim == 0 and self.num_cables == 1:
             u = u.reshape(1)
         if u.shape != (self.num_cables,):
