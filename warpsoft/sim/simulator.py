@@ -4,11 +4,13 @@ from __future__ import annotations
 import functools
 import logging
 import time as _time
+import warnings
 
 import numpy as np
 import warp as wp
 
-from warpsoft.errors import ModelError, SimulationError
+from warpsoft.errors import InvertedElementsError, ModelError, SimulationError
+from warpsoft.kernels.inversion import inversion_kernels
 from warpsoft.solvers.implicit_euler import ImplicitEuler
 from warpsoft.sim.trajectory import Trajectory
 
@@ -38,13 +40,21 @@ class Simulator:
             devices that support conditional graph nodes (CUDA 12.4+ driver) with a device
             linear solver. True on the cpu device uses Warp's experimental CPU graph capture.
             A controller's implicit (Woodbury) treatment is captured too.
+        on_inversion: what a step that leaves tetrahedra inverted (det F <= 0) does: "raise"
+            (default) an InvertedElementsError naming the step, the count and the worst element,
+            or "warn" once per run and go on. Each step counts them with a per-tetrahedron kernel
+            (checked every step on the cpu device, at each recorded sample on CUDA); a
+            trajectory holds the count per sample (`inverted_elements`).
     """
 
     def __init__(self, robot, dt=0.01, device="cpu", dtype="float64", *, linear_solver="auto", newton_iterations=1,
                  max_speed=1.0e3, assembly=None, pull_only=False, initial_positions=None, initial_velocities=None,
-                 graph=None):
+                 graph=None, on_inversion="raise"):
         if not (np.isfinite(dt) and dt > 0):
             raise ModelError(f"Simulator: dt must be a positive time step in seconds; got {dt!r}")
+        if on_inversion not in ("raise", "warn"):
+            raise ModelError(f"Simulator: on_inversion must be 'raise' or 'warn'; got {on_inversion!r}")
+        self.on_inversion = on_inversion
         self.robot = robot.freeze()
         self.dt = float(dt)
         self.pull_only = bool(pull_only)
@@ -52,6 +62,11 @@ class Simulator:
         self.control = self.model.control()
         self._states = [self.model.state(), self.model.state()]
         self._assigned_u = None  # the host tensions last copied to the device
+        self._inv_kernel = inversion_kernels(self.model.scalar)["count_inverted"]
+        self._inv_one = wp.zeros(1, dtype=wp.int32, device=self.model.device)  # a step's count outside run
+        self._inv_run = None  # (steps,) counts of the steps of the current run, slot = step in the run
+        self._inv_slot = 0
+        self._inv_warned = False
         self._solver_options = dict(linear_solver=linear_solver, newton_iterations=newton_iterations,
                                     max_speed=max_speed, assembly=assembly)
         self._make_solver(graph)
@@ -100,8 +115,20 @@ class Simulator:
         """Set the state (default: rest shape at rest) and the clock [s]."""
         N = self.robot.num_nodes
         for name, a in (("positions", positions), ("velocities", velocities)):
-            if a is not None and np.asarray(a).shape != (N, 3):
-                raise ModelError(f"Simulator.reset: {name} must have shape ({N}, 3); got {np.asarray(a).shape}")
+            if a is None:
+                continue
+            try:
+                a = np.asarray(a, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ModelError(f"Simulator.reset: {name} must be an ({N}, 3) array of numbers ({exc})") from None
+            if a.shape != (N, 3):
+                raise ModelError(f"Simulator.reset: {name} must have shape ({N}, 3); got {a.shape}")
+            bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+            if bad.size:
+                raise ModelError(
+                    f"Simulator.reset: {name} of nodes {bad[:8].tolist()}{' ...' if bad.size > 8 else ''} ({bad.size} "
+                    f"in all) are NaN or infinite (first: node {int(bad[0])} at {a[bad[0]].tolist()}); give finite "
+                    f"{name}")
         q = self.robot.mesh.nodes if positions is None else positions
         v = np.zeros((N, 3)) if velocities is None else velocities
         self._states[0].q.assign(np.asarray(q, dtype=self.model.np_dtype))
@@ -110,6 +137,7 @@ class Simulator:
         self.steps = 0
         self.solver.reset_counter(0)
         self.solver.reset_history()
+        self._inv_warned = False
 
     def positions(self) -> np.ndarray:
         return self.state.q.numpy().astype(np.float64)
@@ -169,8 +197,56 @@ class Simulator:
         self._states.reverse()
         self.steps += 1
         self.time += self.dt
+        buf, slot = self._count_inversions()
         if self.model.device.is_cpu:
             self._check()
+            n = int(buf.numpy()[slot])
+            if n:
+                self._inverted(self.steps - 1, n)
+
+    def _count_inversions(self):
+        """Launch the inversion count of the current state into its slot (no host synchronisation)."""
+        if self._inv_run is not None and self._inv_slot < len(self._inv_run):
+            buf, slot = self._inv_run, self._inv_slot
+            self._inv_slot += 1
+        else:
+            buf, slot = self._inv_one, 0
+            buf.zero_()
+        wp.launch(self._inv_kernel, dim=self.model.num_tets, inputs=[self.state.q, self.model.tets, slot, buf],
+                  device=self.model.device)
+        return buf, slot
+
+    def inverted_elements(self, positions=None):
+        """(count, worst element, its det F) of the tetrahedra inverted (det F <= 0) at `positions`
+        (default the current state), computed on the host."""
+        from warpsoft.mesh.tetmesh import signed_volumes
+
+        q = self.positions() if positions is None else np.asarray(positions, dtype=np.float64)
+        mesh = self.robot.mesh
+        with np.errstate(invalid="ignore"):
+            detF = signed_volumes(q, mesh.tets) / mesh.volumes()
+        detF = np.where(np.isfinite(detF), detF, np.inf)
+        worst = int(np.argmin(detF))
+        return int(np.count_nonzero(detF <= 0)), worst, float(detF[worst])
+
+    def _inverted(self, step, count, now=False):
+        """Raise or warn (once per run) for `count` elements inverted at the end of `step`."""
+        if self.on_inversion == "warn" and self._inv_warned:
+            return
+        _, worst, det = self.inverted_elements()
+        nodes = self.robot.mesh.tets[worst].tolist()
+        where = (f"now, at t = {self.time:.4g} s" if now else "there")
+        msg = (f"{count} of {self.robot.mesh.num_tets} tetrahedra are inverted (det F <= 0) after step {step} "
+               f"(t = {(step + 1) * self.dt:.4g} s); the worst {where} is element {worst} (nodes {nodes}, det F = "
+               f"{det:.3g}): the loads are too large for this mesh and step (the body is turned inside out); lower "
+               "the tensions or dt, or refine the mesh")
+        if self.on_inversion == "raise":
+            raise InvertedElementsError(msg + ", or pass Simulator(..., on_inversion='warn') to go on and count them",
+                                        step=step, count=count, worst=worst)
+        self._inv_warned = True
+        log.warning("%s", msg)
+        warnings.warn(msg + " (on_inversion='warn': the run goes on; the trajectory counts them per sample)",
+                      RuntimeWarning, stacklevel=3)
 
     def _graph_step(self, s_in, s_out, feedback):
         """Replay the captured step s_in -> s_out (capturing it the first time).
@@ -210,16 +286,23 @@ class Simulator:
         sample reads the state back and so waits for the device: for speed, record
         every k steps and give constant tensions or a controller rather than a
         callback (which reads the state whenever it asks for positions or velocities).
+
+        `duration` is run as round(duration / dt) steps: shorter than one step raises
+        ModelError, not a whole number of steps warns (info["duration"] is the time run).
         """
-        if not (np.isfinite(duration) and duration > 0):
-            raise ModelError(f"Simulator.run: duration must be > 0 s; got {duration!r}")
+        n_steps = self._check_run_options(duration, record_every)
+        record_every = int(record_every)
         if reset:
             self.reset()
-        n_steps = int(round(duration / self.dt))
         fn, feedback = self._tension_source(tensions)
         m = self.robot.num_cables
-        times, qs, vs, us = [], [], [], []
+        times, qs, vs, us, inv = [], [], [], [], []
         counts = dict(negative_tension_steps=0, clamped_steps=0)
+        self._inv_run = wp.zeros(n_steps, dtype=wp.int32, device=self.model.device)
+        self._inv_slot = 0
+        self._inv_warned = False
+        inv_read = [0]  # steps of this run whose counts were read back
+        step0 = self.steps
         if feedback is not None:
             feedback.reset_counters()
 
@@ -228,11 +311,22 @@ class Simulator:
                 return feedback.last_tensions()
             return self.control.tensions.numpy()[:m].astype(np.float64)
 
-        def record(u):
+        def record(u, n_inverted):
             times.append(self.time)
             qs.append(self.positions())
             vs.append(self.velocities())
             us.append(np.asarray(u, dtype=np.float64).copy())
+            inv.append(n_inverted)
+
+        def inverted_since_last():
+            """Max count over the steps since the last sample (reads the counts back: a sync on CUDA)."""
+            c = self._inv_run.numpy()[inv_read[0]:self._inv_slot]
+            first = np.flatnonzero(c)
+            if first.size and not self.model.device.is_cpu:  # the cpu device checked every step
+                k = int(first[0])
+                self._inverted(step0 + inv_read[0] + k, int(c[k]), now=True)
+            inv_read[0] = self._inv_slot
+            return int(c.max()) if c.size else 0
 
         bar = None
         if progress:
@@ -241,29 +335,34 @@ class Simulator:
             bar = tqdm(total=n_steps, desc="simulating", unit="step", leave=False)
         t0 = _time.perf_counter()
         its0, unconv0 = self.solver.total_iterations, self.solver.unconverged_solves
-        # exactly one of fn (host tensions) and feedback (device kernel) is set
-        u_first = self._host_tensions(fn) if fn is not None else feedback.initial_tensions(self)
-        record(u_first)
-        for i in range(n_steps):
-            if fn is not None:
-                u = u_first if i == 0 else self._host_tensions(fn)
-                if np.any(u < 0):
-                    counts["negative_tension_steps"] += 1
-                    if self.pull_only:
-                        counts["clamped_steps"] += 1
-                self.step(u)
-            else:
-                self.step(feedback=feedback)
-            if (i + 1) % record_every == 0 or i + 1 == n_steps:
-                if not self.model.device.is_cpu:
-                    self._check()
-                record(current_u())
+        try:
+            # exactly one of fn (host tensions) and feedback (device kernel) is set
+            u_first = self._host_tensions(fn) if fn is not None else feedback.initial_tensions(self)
+            applied_first = np.maximum(u_first, 0.0) if (fn is not None and self.pull_only) else u_first
+            record(applied_first, self.inverted_elements()[0])
+            for i in range(n_steps):
+                if fn is not None:
+                    u = u_first if i == 0 else self._host_tensions(fn)
+                    if np.any(u < 0):
+                        counts["negative_tension_steps"] += 1
+                        if self.pull_only:
+                            counts["clamped_steps"] += 1
+                    self.step(u)
+                else:
+                    self.step(feedback=feedback)
+                if (i + 1) % record_every == 0 or i + 1 == n_steps:
+                    if not self.model.device.is_cpu:
+                        self._check()
+                    record(current_u(), inverted_since_last())
+                if bar is not None:
+                    bar.update(1)
+            wp.synchronize_device(self.model.device)
+            self._check()
+            per_step = self._inv_run.numpy()[: self._inv_slot].copy()
+        finally:
+            self._inv_run = None
             if bar is not None:
-                bar.update(1)
-        if bar is not None:
-            bar.close()
-        wp.synchronize_device(self.model.device)
-        self._check()
+                bar.close()
         wall = _time.perf_counter() - t0
         unconverged = self.solver.unconverged_solves - unconv0
         if unconverged and self.solver.on_device:
@@ -272,7 +371,11 @@ class Simulator:
         info = dict(steps=n_steps, wall_time_s=wall, device=str(self.model.device), dtype=self.model.dtype,
                     linear_solver=self.solver.linear_solver, solve_tolerance=self.solver.tol,
                     linear_iterations=self.solver.total_iterations - its0, pull_only=self.pull_only,
-                    unconverged_solves=self.solver.unconverged_solves, **counts)
+                    unconverged_solves=self.solver.unconverged_solves, duration=n_steps * self.dt,
+                    inverted_steps=int(np.count_nonzero(per_step)),
+                    max_inverted_elements=int(per_step.max()) if per_step.size else 0,
+                    first_inverted_step=(step0 + int(np.flatnonzero(per_step)[0])) if per_step.any() else None,
+                    on_inversion=self.on_inversion, **counts)
         if feedback is not None:
             info.update(feedback.counters())
         rb = self.robot
@@ -280,7 +383,33 @@ class Simulator:
         return Trajectory(times=np.array(times), positions=np.stack(qs), velocities=np.stack(vs),
                           tensions=np.stack(us).reshape(len(times), m), surface=rb.mesh.surface_triangles(),
                           fixed_nodes=rb.fixed_nodes, cable_paths=cable_paths,
-                          cable_names=[c.name for c in rb.cables], dt=self.dt, info=info)
+                          cable_names=[c.name for c in rb.cables], dt=self.dt, info=info,
+                          inverted_elements=np.array(inv, dtype=np.int64))
+
+    def _check_run_options(self, duration, record_every) -> int:
+        """The number of steps of `run(duration, record_every=...)`, or ModelError (before any work)."""
+        try:
+            d = float(duration)
+        except (TypeError, ValueError):
+            d = float("nan")
+        if not (np.isfinite(d) and d > 0):
+            raise ModelError(f"Simulator.run: duration must be > 0 s; got {duration!r}")
+        from warpsoft.sim.robot import _is_integer
+
+        if not _is_integer(record_every) or int(record_every) < 1:
+            raise ModelError(f"Simulator.run: record_every must be an integer >= 1 (record every k-th step); "
+                             f"got {record_every!r}")
+        ratio = d / self.dt
+        n_steps = int(round(ratio))
+        if n_steps == 0:
+            raise ModelError(f"Simulator.run: duration {d:g} s is shorter than half a step (dt = {self.dt:g} s), so "
+                             f"no step would run; give a duration >= dt or a smaller dt")
+        if abs(ratio - n_steps) > 1e-6:
+            msg = (f"Simulator.run: duration {d:g} s is not a whole number of steps of dt = {self.dt:g} s; running "
+                   f"{n_steps} steps ({n_steps * self.dt:.6g} s)")
+            log.warning("%s", msg)
+            warnings.warn(msg, RuntimeWarning, stacklevel=3)
+        return n_steps
 
 
 class _StateView:

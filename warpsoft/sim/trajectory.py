@@ -28,7 +28,11 @@ class Trajectory:
         cable_names: one name per cable.
         dt: the simulation time step [s].
         info: free-form run information (solver iterations, wall time, the
-            number of steps in which a tension limit was active, ...).
+            number of steps in which a tension limit was active, the steps with
+            inverted elements, ...).
+        inverted_elements: (T,) the number of inverted tetrahedra (det F <= 0) at
+            each sample, the largest over the steps since the previous sample
+            (all zero for a valid run; default zeros).
     """
 
     times: np.ndarray
@@ -41,6 +45,7 @@ class Trajectory:
     cable_names: list = field(default_factory=list)
     dt: float = 0.0
     info: dict = field(default_factory=dict)
+    inverted_elements: np.ndarray | None = None
 
     def __post_init__(self):
         self.times = np.asarray(self.times, dtype=np.float64)
@@ -59,6 +64,12 @@ class Trajectory:
             raise ValueError(
                 f"Trajectory.velocities must have the shape of positions {self.positions.shape}; got {self.velocities.shape}"
             )
+        if self.inverted_elements is None:
+            self.inverted_elements = np.zeros(T, dtype=np.int64)
+        self.inverted_elements = np.asarray(self.inverted_elements, dtype=np.int64).reshape(-1)
+        if self.inverted_elements.shape != (T,):
+            raise ValueError(f"Trajectory.inverted_elements must have one count per sample ({T},); got "
+                             f"{self.inverted_elements.shape}")
 
     @property
     def num_frames(self) -> int:
@@ -80,7 +91,7 @@ class Trajectory:
             times=self.times, positions=self.positions, velocities=self.velocities,
             tensions=self.tensions, surface=self.surface, fixed_nodes=self.fixed_nodes,
             dt=np.array(self.dt), info=np.array(json.dumps(self.info, default=str)),
-            cable_names=np.array(self.cable_names, dtype=str),
+            cable_names=np.array(self.cable_names, dtype=str), inverted_elements=self.inverted_elements,
         )
         for i, p in enumerate(self.cable_paths):
             arrays[f"cable_path_{i}"] = p
@@ -98,4 +109,5 @@ class Trajectory:
                 cable_paths=[z[f"cable_path_{i}"] for i in range(n_cables)],
                 cable_names=[str(s) for s in z["cable_names"]], dt=float(z["dt"]),
                 info=json.loads(str(z["info"])),
+                inverted_elements=z["inverted_elements"] if "inverted_elements" in z.files else None,
             )
