@@ -37,7 +37,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from warpsoft.errors import ModelError
+from warpsoft.errors import FileFormatError, ModelError
 
 __all__ = ["LinearModel", "LinearResponse", "position_output_matrix"]
 
@@ -660,20 +660,39 @@ class LinearModel:
 
     @classmethod
     def load(cls, path):
-        """Read a model written by :meth:`save`."""
-        with np.load(os.fspath(path), allow_pickle=False) as f:
-            version = int(f["format_version"]) if "format_version" in f else None
-            if version is None or version > _FORMAT_VERSION:
-                raise ModelError(f"{path} is not a warpsoft LinearModel file (format {version})")
-            mats = {}
-            for name in _SPARSE_NAMES:
-                mats[name] = sp.csr_matrix((f[f"{name}_data"], f[f"{name}_indices"], f[f"{name}_indptr"]),
-                                           shape=tuple(f[f"{name}_shape"]))
-            lin = cls(mats["M"], mats["K"], mats["D"], mats["H"], f["free_dofs"], f["q0"], f["u0"],
-                      C=mats["C"], num_nodes=int(f["num_nodes"]), info=json.loads(str(f["info_json"])))
-            if bool(f["has_output_nodes"]):
-                lin.output_nodes = f["output_nodes"].astype(np.int64)
-            lin.output_dofs = f["output_dofs"].astype(np.int64) if bool(f["has_output_dofs"]) else None
+        """Read a model written by :meth:`save` (``load("c1")`` reads the ``c1.npz`` that
+        ``save("c1")`` wrote). A truncated, corrupt or foreign file raises FileFormatError
+        naming the part; the sparse matrices are checked before they are rebuilt."""
+        from warpsoft.npz import open_npz
+
+        with open_npz(path, "LinearModel") as f:
+            if "format_version" not in f:
+                raise FileFormatError(f"{str(f.path)!r} is not a warpsoft LinearModel file (no format_version; it "
+                                      f"holds {sorted(f.files)[:8]})")
+            version = f.scalar("format_version")
+            if version > _FORMAT_VERSION:
+                raise FileFormatError(f"{str(f.path)!r} is a LinearModel file of format {version}, newer than this "
+                                      f"warpsoft reads ({_FORMAT_VERSION}); update warpsoft")
+            f.require([f"{n}_{p}" for n in _SPARSE_NAMES for p in ("data", "indices", "indptr", "shape")]
+                      + ["free_dofs", "q0", "u0", "num_nodes", "info_json", "has_output_nodes", "output_nodes",
+                         "has_output_dofs", "output_dofs"])
+            mats = {name: f.csr(name) for name in _SPARSE_NAMES}
+            try:
+                info = json.loads(f.scalar("info_json", "str"))
+            except json.JSONDecodeError as exc:
+                raise f.fail("part 'info_json'", f"is not JSON ({exc})") from None
+            if not isinstance(info, dict):
+                raise f.fail("part 'info_json'", f"holds a {type(info).__name__}, not a JSON object")
+            try:
+                lin = cls(mats["M"], mats["K"], mats["D"], mats["H"], f.array("free_dofs", kind="int", ndim=1),
+                          f.array("q0", kind="float"), f.array("u0", kind="float"), C=mats["C"],
+                          num_nodes=f.scalar("num_nodes"), info=info)
+            except ModelError as exc:
+                raise f.fail("content", f"is inconsistent ({exc})") from None
+            if f.scalar("has_output_nodes", "bool"):
+                lin.output_nodes = f.array("output_nodes", kind="int", ndim=1).astype(np.int64)
+            lin.output_dofs = (f.array("output_dofs", kind="int", ndim=1).astype(np.int64)
+                               if f.scalar("has_output_dofs", "bool") else None)
         return lin
 
     def to_mat(self, path):
