@@ -234,7 +234,29 @@ def _check_path(path) -> Path:
         )
     if path.is_dir():
         raise USDExportError(f"cannot write {str(path)!r}: it is a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise USDExportError(f"cannot write {str(path)!r}: the folder {str(folder.resolve())!r} is not writable; "
+                             "pick another folder or change its permissions")
     return path
+
+
+def _check_range(trajectory: Trajectory, scale: float, samples):
+    """USDExportError for positions of the exported `samples` beyond what float32 USD points
+    hold (they would become inf)."""
+    limit = float(np.finfo(np.float32).max)
+    times = trajectory.times
+    for what, arr in [("positions", trajectory.positions)] + [
+            (f"cable_paths[{c}]", np.asarray(p)) for c, p in enumerate(trajectory.cable_paths)]:
+        big = np.abs(arr[samples]) * scale > limit
+        if big.any():
+            j, i, _ = (int(v) for v in np.argwhere(big)[0])
+            k = int(samples[j])
+            point = "node" if what == "positions" else "point"
+            raise USDExportError(
+                f"trajectory.{what} at sample {k} (t = {times[k]:g} s), {point} {i}, is {arr[k, i].tolist()} m: beyond "
+                f"the float32 range ({limit:.3g}) that USD points hold (it would be written as inf); the simulation "
+                "ran away there: export the samples before it (frame_range) or fix the run"
+            )
 
 
 def _check_trajectory(trajectory: Trajectory):
@@ -399,6 +421,7 @@ def write(
     t_frames = times[0] + codes / fps
     i0, i1, w = _interp_weights(times, t_frames, interpolation)
     scale = 1.0 / meters_per_unit
+    _check_range(trajectory, scale, np.unique(np.concatenate([np.ravel(i0), np.ravel(i1)])))
 
     node_map = surface_node_map(trajectory)
     remap = np.searchsorted(node_map, surface)
@@ -534,9 +557,19 @@ def write(
     # so that a failure never leaves a truncated file behind.
     tmp = str(path.with_name(f".{path.stem}.{os.getpid()}.{id(stage):x}.tmp{path.suffix}"))
     try:
-        if not layer.Export(tmp):
+        try:
+            ok = layer.Export(tmp)
+        except Exception as exc:  # pxr.Tf.ErrorException: the folder is read-only, the disk full, ...
+            detail = "; ".join(part.rsplit(" : ", 1)[-1].strip() for part in str(exc).strip().splitlines()
+                               if part.strip()) or type(exc).__name__
+            raise USDExportError(f"USD could not write {str(path)!r} ({detail}); check that its folder is writable "
+                                 "and the disk has room") from None
+        if not ok:
             raise USDExportError(f"USD could not write {str(path)!r}")
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise USDExportError(f"could not move the written file into place at {str(path)!r}: {exc}") from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
