@@ -7,13 +7,25 @@
 
 Each verb has --help. A scene script defines `main(argv)` and, for
 `linearize`, `parser()` and `build_robot(args)` (see scenes/trunk.py).
+
+A warpsoft error (or a missing file) ends a command with one line on stderr, `warpsoft VERB:
+error: ...`, and exit status 2 (set WARPSOFT_TRACEBACK=1 for the traceback). A scene's common
+options (--duration, --dt, --fps, --mesh, ...) are checked before any work (`check_scene_args`);
+a scene run directly can do the same with `scene_main(parser(), run, argv)`.
 """
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import runpy
 import sys
 from pathlib import Path
+
+from warpsoft.errors import ModelError, WarpsoftError
+
+#: what a command reports in one line instead of a traceback
+USER_ERRORS = (WarpsoftError, FileNotFoundError)
 
 
 def _load_scene(path):
@@ -23,10 +35,74 @@ def _load_scene(path):
     return runpy.run_path(str(p), run_name="warpsoft_scene")
 
 
+def check_scene_args(args, robot=None):
+    """ModelError (or FileNotFoundError) for a scene's common options out of range, before any
+    work: --duration, --dt (> 0, duration at least half a step), --fps (> 0), --r-v/--r-d (>= 1),
+    --scale (> 0), tensions (finite), --mesh/--cables (existing files) and, given the robot,
+    --release-cable (one of its cables). Options a scene does not have are skipped."""
+    get = lambda name: getattr(args, name, None)  # noqa: E731
+
+    def number(name, value):
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ModelError(f"--{name.replace('_', '-')} must be a number; got {value!r}") from None
+
+    for name in ("duration", "dt", "fps", "scale"):
+        v = get(name)
+        if v is not None and not (math.isfinite(number(name, v)) and float(v) > 0):
+            raise ModelError(f"--{name.replace('_', '-')} must be a positive number; got {v!r}")
+    if get("duration") is not None and get("dt") is not None and round(float(args.duration) / float(args.dt)) < 1:
+        raise ModelError(f"--duration {args.duration:g} s is shorter than half a step (--dt {args.dt:g} s): no step "
+                         "would run")
+    for name in ("release_tension", "pretension", "snapshot_amplitude"):
+        v = get(name)
+        if v is not None and not math.isfinite(number(name, v)):
+            raise ModelError(f"--{name.replace('_', '-')} must be a finite tension [N]; got {v!r}")
+    for name in ("r_v", "r_d"):
+        v = get(name)
+        if v is not None and int(v) < 1:
+            raise ModelError(f"--{name.replace('_', '-')} must be at least 1 mode; got {v!r}")
+    for name in ("mesh", "cables"):
+        v = get(name)
+        if v and not Path(v).is_file():
+            raise FileNotFoundError(f"--{name} {v!r}: no such file")
+    c = get("release_cable")
+    if c is not None:
+        m = None if robot is None else robot.num_cables
+        if int(c) < 0 or (m is not None and int(c) >= m):
+            names = "" if robot is None else f" ({', '.join(cab.name for cab in robot.cables)})"
+            raise ModelError(f"--release-cable {c} is not a cable of the robot: give 0..{'m-1' if m is None else m - 1}"
+                             f"{names}")
+
+
+def _fail(verb, exc):
+    """One line on stderr and exit status 2 (the traceback with WARPSOFT_TRACEBACK=1)."""
+    if os.environ.get("WARPSOFT_TRACEBACK"):
+        raise exc
+    msg = " ".join(str(exc).split()) or type(exc).__name__
+    print(f"{verb}: error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def scene_main(parser, run, argv=None):
+    """A scene's main: parse `argv` with `parser`, check the common options
+    (`check_scene_args`), call `run(args)`, and report a warpsoft error or a missing file in
+    one line (exit status 2) instead of a traceback."""
+    args = parser.parse_args(argv)
+    try:
+        check_scene_args(args)
+        return run(args)
+    except USER_ERRORS as exc:
+        _fail(parser.prog, exc)
+
+
 def cmd_run(args, rest):
     scene = _load_scene(args.scene)
     if "main" not in scene:
         raise SystemExit(f"warpsoft run: {args.scene} defines no main(argv)")
+    if "parser" in scene:  # check the common options before the scene starts its work
+        check_scene_args(scene["parser"]().parse_args(rest))
     scene["main"](rest)
 
 
@@ -112,11 +188,18 @@ def main(argv=None):
     p.set_defaults(fn=cmd_export_usd)
     if argv and argv[0] == "run" and len(argv) > 1 and argv[1] not in ("-h", "--help"):
         args = ap.parse_args(argv[:2])
-        return args.fn(args, argv[2:])
+        return _call(args, argv[2:])
     args, rest = ap.parse_known_args(argv)
     if rest and args.verb != "linearize":
         ap.error(f"unrecognized arguments: {' '.join(rest)}")
-    return args.fn(args, rest)
+    return _call(args, rest)
+
+
+def _call(args, rest):
+    try:
+        return args.fn(args, rest)
+    except USER_ERRORS as exc:
+        _fail(f"warpsoft {args.verb}", exc)
 
 
 if __name__ == "__main__":
