@@ -169,7 +169,11 @@ class Simulator:
             u = fn(self.time, view)
         except Exception as exc:
             raise ModelError(f"the tensions callback failed at t = {self.time:.4g} s: {exc}") from exc
-        u = np.asarray(u, dtype=np.float64)
+        try:
+            u = np.asarray(u, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f"the tensions callback returned {u!r} at t = {self.time:.4g} s, not numbers ({exc}); it "
+                             f"must return {self.robot.num_cables} finite tension(s) [N]") from None
         if u.shape != (self.robot.num_cables,) or not np.all(np.isfinite(u)):
             raise ModelError(
                 f"the tensions callback returned {u.tolist() if u.size < 20 else u.shape} at t = {self.time:.4g} s; "
