@@ -346,6 +346,22 @@ def test_polar_iterations_must_be_a_non_negative_integer(small, value):
         ws.SoftRobot(small, polar_iterations=value)
 
 
+@pytest.mark.parametrize("kw, match", [
+    (dict(newton_iterations=1.5), "newton_iterations must be an integer >= 1"),
+    (dict(max_speed=-1.0), "max_speed must be a speed > 0"), (dict(max_speed=float("nan")), "max_speed"),
+    (dict(dtype="float16"), "dtype must be 'float64' or 'float32'"),
+    (dict(device="tpu"), "device 'tpu' is not a Warp device here"),
+])
+def test_simulator_options_are_checked_before_any_work(small, kw, match):
+    robot = clamped(small)
+    with pytest.raises(ModelError, match=match):
+        ws.Simulator(robot, dt=0.01, **kw)
+    robot.fix_nodes([1])  # still mutable: nothing was built
+    sim = ws.Simulator(robot, dt=0.01)
+    with pytest.raises(ModelError, match="max_speed must be"):
+        sim.configure_solver(max_speed=0.0)
+
+
 def test_a_nan_cable_tolerance_is_refused(small):
     robot = ws.SoftRobot(small)
     with pytest.raises(ModelError, match=r"cable 'c': tolerance must be a distance >= 0"):

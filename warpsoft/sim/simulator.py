@@ -55,6 +55,7 @@ class Simulator:
         if on_inversion not in ("raise", "warn"):
             raise ModelError(f"Simulator: on_inversion must be 'raise' or 'warn'; got {on_inversion!r}")
         self.on_inversion = on_inversion
+        _check_options(device, dtype, newton_iterations, max_speed)
         self.robot = robot.freeze()
         self.dt = float(dt)
         self.pull_only = bool(pull_only)
@@ -98,6 +99,8 @@ class Simulator:
                              f"{unknown}")
         if linear_solver is not None:
             options["linear_solver"] = linear_solver
+        o = dict(self._solver_options, **options)
+        _check_options(self.model.device, self.model.dtype, o["newton_iterations"], o["max_speed"])
         self._solver_options.update(options)
         self._make_solver(self._graph_option)
         self.solver.reset_counter(self.steps)
@@ -414,6 +417,28 @@ class Simulator:
             log.warning("%s", msg)
             warnings.warn(msg, RuntimeWarning, stacklevel=3)
         return n_steps
+
+
+def _check_options(device, dtype, newton_iterations, max_speed):
+    """ModelError for a Simulator's device, dtype, newton_iterations or max_speed out of range."""
+    from warpsoft.sim.robot import _is_integer
+
+    if str(dtype) not in ("float64", "float32") and dtype not in (wp.float64, wp.float32):
+        raise ModelError(f"Simulator: dtype must be 'float64' or 'float32'; got {dtype!r}")
+    try:
+        wp.get_device(device)
+    except Exception as exc:  # Warp raises ValueError or RuntimeError for unknown or absent devices
+        raise ModelError(f"Simulator: device {device!r} is not a Warp device here ({exc}); use 'cpu' or 'cuda:0' "
+                         f"(wp.get_cuda_device_count() = {wp.get_cuda_device_count()})") from None
+    if not _is_integer(newton_iterations) or int(newton_iterations) < 1:
+        raise ModelError(f"Simulator: newton_iterations must be an integer >= 1; got {newton_iterations!r}")
+    try:
+        ok = float(max_speed) > 0 and not np.isnan(float(max_speed))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ModelError(f"Simulator: max_speed must be a speed > 0 [m/s] (a faster node means the step ran away; "
+                         f"inf: no limit); got {max_speed!r}")
 
 
 class _StateView:
