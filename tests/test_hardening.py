@@ -66,8 +66,8 @@ def test_a_garbage_vtk_names_meshios_reason(tmp_path):
 
 
 # ----------------------------------------------------------------------------- 2. inverted elements
-def test_huge_tensions_that_invert_elements_raise_naming_step_count_and_element():
-    sim = ws.Simulator(beam(), dt=0.01)
+def test_huge_tensions_that_invert_elements_raise_naming_step_count_and_element(device):
+    sim = ws.Simulator(beam(), dt=0.01, device=device)
     with pytest.raises(InvertedElementsError, match=r"tetrahedra are inverted \(det F <= 0\) after step 0 .*"
                                                     r"worst .* element \d+") as ei:
         sim.run(0.5, tensions=[1000.0])
@@ -75,10 +75,10 @@ def test_huge_tensions_that_invert_elements_raise_naming_step_count_and_element(
     assert "on_inversion='warn'" in str(ei.value)
 
 
-def test_on_inversion_warn_runs_on_and_the_trajectory_counts_per_sample():
-    sim = ws.Simulator(beam(), dt=0.01, on_inversion="warn")
+def test_on_inversion_warn_runs_on_and_the_trajectory_counts_per_sample(device):
+    sim = ws.Simulator(beam(), dt=0.01, on_inversion="warn", device=device)
     with pytest.warns(RuntimeWarning, match="inverted"):
-        tr = sim.run(0.1, tensions=[1000.0])
+        tr = sim.run(0.1, tensions=[1000.0], record_every=2)
     assert tr.inverted_elements.shape == tr.times.shape
     assert tr.inverted_elements[0] == 0 and tr.inverted_elements.max() > 0
     assert tr.info["inverted_steps"] > 0 and tr.info["first_inverted_step"] == 0

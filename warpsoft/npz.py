@@ -42,16 +42,19 @@ def open_npz(path, what: str) -> "NpzReader":
         raise FileFormatError(f"{str(p)!r} is a folder, not a {what} file")
     if p.stat().st_size == 0:
         raise FileFormatError(f"{str(p)!r} is empty (0 bytes), not a {what} file; save the {what} again")
+    fh = open(p, "rb")  # ours to close, also when numpy fails on it
     try:
-        f = np.load(str(p), allow_pickle=False)
+        f = np.load(fh, allow_pickle=False)
     except READ_ERRORS as exc:
+        fh.close()
         raise FileFormatError(
             f"{str(p)!r} is not a readable {what} file (.npz written by its save): {_why(exc)}; the file may be "
             "truncated, corrupt or of another kind; save it again"
         ) from None
     if not isinstance(f, np.lib.npyio.NpzFile):
+        fh.close()
         raise FileFormatError(f"{str(p)!r} holds a single numpy array, not a {what} file (.npz written by its save)")
-    return NpzReader(f, p, what)
+    return NpzReader(f, p, what, fh)
 
 
 def _why(exc) -> str:
@@ -64,8 +67,8 @@ def _why(exc) -> str:
 class NpzReader:
     """The parts of an open .npz file, read with checks (a context manager that closes it)."""
 
-    def __init__(self, f, path: Path, what: str):
-        self.f, self.path, self.what = f, path, what
+    def __init__(self, f, path: Path, what: str, handle=None):
+        self.f, self.path, self.what, self._handle = f, path, what, handle
         self.files = set(f.files)
 
     def __enter__(self):
@@ -73,6 +76,8 @@ class NpzReader:
 
     def __exit__(self, *exc):
         self.f.close()
+        if self._handle is not None:
+            self._handle.close()
 
     def __contains__(self, key):
         return key in self.files

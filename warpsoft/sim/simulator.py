@@ -327,7 +327,8 @@ class Simulator:
 
         def inverted_since_last():
             """Max count over the steps since the last sample (reads the counts back: a sync on CUDA)."""
-            c = self._inv_run.numpy()[inv_read[0]:self._inv_slot]
+            a, b = inv_read[0], self._inv_slot
+            c = self._inv_run[a:b].numpy() if b > a else np.zeros(0, dtype=np.int32)  # only the new slots
             first = np.flatnonzero(c)
             if first.size and not self.model.device.is_cpu:  # the cpu device checked every step
                 k = int(first[0])
