@@ -30,6 +30,8 @@ def fem_kernels(scalar):
     vec3 = wp.types.vector(3, scalar)
     mat33 = wp.types.matrix((3, 3), scalar)
     eye_tol = scalar(1.0e-30)
+    # squared step of the Newton polar start at which it has converged (its next step is at round-off)
+    newton_tol = scalar(1.0e-18) if scalar == wp.float64 else scalar(1.0e-10)
 
     @wp.func
     def axial(A: mat33):
@@ -49,14 +51,9 @@ def fem_kernels(scalar):
         return wp.identity(3, scalar) + a * K + b * (K * K)
 
     @wp.func
-    def polar_rotation(F: mat33, iterations: int):
-        """Rotation R of F = R S, refined by Newton steps on skew(R^T F) = 0.
-
-        Starts from Warp's fixed-sweep SVD (signs fixed so that det R = +1, the
-        smallest singular value taking the sign of det F: robust for inverted
-        elements) and refines to round-off: each step solves
-        (tr(S) I - S) w = axial(S - S^T) for S = sym(R^T F) and sets R <- R exp([w]_x).
-        """
+    def svd_polar_start(F: mat33):
+        """The rotation of F's SVD, signs fixed so that det R = +1, the smallest singular value
+        taking the sign of det F (robust for inverted elements)."""
         U = mat33()
         sig = vec3()
         V = mat33()
@@ -71,8 +68,44 @@ def fem_kernels(scalar):
             U = U * wp.diag(flip)
         if wp.determinant(V) < scalar(0.0):
             V = V * wp.diag(flip)
-        R = U * wp.transpose(V)
+        return U * wp.transpose(V)
+
+    @wp.func
+    def newton_polar_start(F: mat33, scale: scalar):
+        """The polar factor of a well-conditioned F (det F > 0) by scaled Newton steps
+        X <- (g X + X^{-T} / g) / 2, g = det(X)^(-1/3) (Higham), several times cheaper than an
+        SVD; a matrix with R[0, 0] = 3 where F is not so (det F small or negative, or no
+        convergence in 8 steps): the caller takes the SVD's start then."""
+        fail = mat33(scalar(3.0), scalar(0.0), scalar(0.0), scalar(0.0), scalar(0.0), scalar(0.0),
+                     scalar(0.0), scalar(0.0), scalar(0.0))
+        d = wp.determinant(F)
+        # det F against the cube of F's rms singular value: well inside the non-inverted elements
+        s3 = scale / scalar(3.0)
+        if d <= scalar(0.05) * s3 * wp.sqrt(s3):
+            return fail
+        X = F
+        for it in range(8):
+            g = wp.pow(wp.determinant(X), scalar(-1.0) / scalar(3.0))
+            Y = scalar(0.5) * (g * X + wp.transpose(wp.inverse(X)) / g)
+            D = Y - X
+            X = Y
+            if wp.ddot(D, D) <= newton_tol:
+                return X
+        return fail
+
+    @wp.func
+    def polar_rotation(F: mat33, iterations: int):
+        """Rotation R of F = R S, refined by Newton steps on skew(R^T F) = 0.
+
+        Starts from Warp's fixed-sweep SVD (signs fixed so that det R = +1, the
+        smallest singular value taking the sign of det F: robust for inverted
+        elements) and refines to round-off: each step solves
+        (tr(S) I - S) w = axial(S - S^T) for S = sym(R^T F) and sets R <- R exp([w]_x).
+        """
         scale = wp.ddot(F, F) + eye_tol
+        R = newton_polar_start(F, scale)
+        if R[0, 0] > scalar(2.0):  # no start that way: the SVD's
+            R = svd_polar_start(F)
         for it in range(iterations):
             A = wp.transpose(R) * F
             a = axial(A)
@@ -168,10 +201,14 @@ def fem_kernels(scalar):
             wp.atomic_sub(f, nj, V * (P * gj))
             wp.atomic_add(Kw, nj, V * (R * (Pw * gj)))
         if write_blocks != 0:
+            # K0_kj = K0_jk^T: each pair's rotated block once, its transpose for the other side
             for j in range(4):
-                for k in range(4):
+                for k in range(j, 4):
                     K0 = rest_block(B, V, m, l, j, k)
-                    wp.atomic_add(blocks, block_index[e, j * 4 + k], k_scale * (R * K0 * wp.transpose(R)))
+                    blk = k_scale * (R * K0 * wp.transpose(R))
+                    wp.atomic_add(blocks, block_index[e, j * 4 + k], blk)
+                    if k != j:
+                        wp.atomic_add(blocks, block_index[e, k * 4 + j], wp.transpose(blk))
 
     @kernel()
     def gather_blocks(
