@@ -97,9 +97,10 @@ def fem_kernels(scalar):
     def polar_rotation(F: mat33, iterations: int):
         """Rotation R of F = R S, refined by Newton steps on skew(R^T F) = 0.
 
-        Starts from Warp's fixed-sweep SVD (signs fixed so that det R = +1, the
-        smallest singular value taking the sign of det F: robust for inverted
-        elements) and refines to round-off: each step solves
+        Starts from scaled Newton steps where F is well-conditioned (det F > 0), else
+        from Warp's fixed-sweep SVD (signs fixed so that det R = +1, the smallest
+        singular value taking the sign of det F: robust for inverted elements), and
+        refines to round-off: each step solves
         (tr(S) I - S) w = axial(S - S^T) for S = sym(R^T F) and sets R <- R exp([w]_x).
         """
         scale = wp.ddot(F, F) + eye_tol
