@@ -212,7 +212,9 @@ class Simulator:
                 self._inverted(self.steps - 1, n)
 
     def _count_inversions(self):
-        """Launch the inversion count of the current state into its slot (no host synchronisation)."""
+        """Launch the inversion count of the current state into its slot (no host synchronisation):
+        the run's buffer while a run has slots left (a run stopped by an error leaves its buffer,
+        still read right on the cpu), else a one-slot buffer."""
         if self._inv_run is not None and self._inv_slot < len(self._inv_run):
             buf, slot = self._inv_run, self._inv_slot
             self._inv_slot += 1
@@ -343,34 +345,32 @@ class Simulator:
             bar = tqdm(total=n_steps, desc="simulating", unit="step", leave=False)
         t0 = _time.perf_counter()
         its0, unconv0 = self.solver.total_iterations, self.solver.unconverged_solves
-        try:
-            # exactly one of fn (host tensions) and feedback (device kernel) is set
-            u_first = self._host_tensions(fn) if fn is not None else feedback.initial_tensions(self)
-            applied_first = np.maximum(u_first, 0.0) if (fn is not None and self.pull_only) else u_first
-            record(applied_first, self.inverted_elements()[0])
-            for i in range(n_steps):
-                if fn is not None:
-                    u = u_first if i == 0 else self._host_tensions(fn)
-                    if np.any(u < 0):
-                        counts["negative_tension_steps"] += 1
-                        if self.pull_only:
-                            counts["clamped_steps"] += 1
-                    self.step(u)
-                else:
-                    self.step(feedback=feedback)
-                if (i + 1) % record_every == 0 or i + 1 == n_steps:
-                    if not self.model.device.is_cpu:
-                        self._check()
-                    record(current_u(), inverted_since_last())
-                if bar is not None:
-                    bar.update(1)
-            wp.synchronize_device(self.model.device)
-            self._check()
-            per_step = self._inv_run.numpy()[: self._inv_slot].copy()
-        finally:
-            self._inv_run = None
+        # exactly one of fn (host tensions) and feedback (device kernel) is set
+        u_first = self._host_tensions(fn) if fn is not None else feedback.initial_tensions(self)
+        applied_first = np.maximum(u_first, 0.0) if (fn is not None and self.pull_only) else u_first
+        record(applied_first, self.inverted_elements()[0])
+        for i in range(n_steps):
+            if fn is not None:
+                u = u_first if i == 0 else self._host_tensions(fn)
+                if np.any(u < 0):
+                    counts["negative_tension_steps"] += 1
+                    if self.pull_only:
+                        counts["clamped_steps"] += 1
+                self.step(u)
+            else:
+                self.step(feedback=feedback)
+            if (i + 1) % record_every == 0 or i + 1 == n_steps:
+                if not self.model.device.is_cpu:
+                    self._check()
+                record(current_u(), inverted_since_last())
             if bar is not None:
-                bar.close()
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        wp.synchronize_device(self.model.device)
+        self._check()
+        per_step = self._inv_run.numpy()[: self._inv_slot].copy()
+        self._inv_run = None
         wall = _time.perf_counter() - t0
         unconverged = self.solver.unconverged_solves - unconv0
         if unconverged and self.solver.on_device:
