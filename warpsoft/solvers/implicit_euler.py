@@ -12,8 +12,8 @@ h (f_n - h K v_n); further iterations (`newton_iterations` > 1) are Newton
 corrections of the backward-Euler residual with the same SPD matrix, refreshed
 at each iterate. Fixed DOFs are projected (identity rows, zero right-hand side).
 
-The linear solve is a linear-solver object (warpsoft.solvers.linear_solvers: LaggedLU, Direct,
-ScipyCG on the CPU; FusedCG, WarpCG on a Warp device), its initial guess part of its options
+The linear solve is a linear-solver object (warpsoft.solvers.linear_solvers: LaggedCholesky,
+Cholesky, LaggedLU, Direct, ScipyCG on the CPU; FusedCG, WarpCG on a Warp device), its initial guess part of its options
 (warpsoft.solvers.initial_guess) and, on a device, its preconditioner too
 (warpsoft.solvers.preconditioners).
 
@@ -43,10 +43,11 @@ class ImplicitEuler:
 
     Args:
         model: the device-side Model (warpsoft.sim.model).
-        linear_solver: a linear-solver object (warpsoft.solvers: LaggedLU(), Direct(), ScipyCG(),
-            WarpCG(...), FusedCG(...)) or its name ("auto": LaggedLU on the cpu device, FusedCG on
-            CUDA; "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg", "fused-cg": that
-            solver with default options).
+        linear_solver: a linear-solver object (warpsoft.solvers: LaggedCholesky(), Cholesky(),
+            LaggedLU(), Direct(), ScipyCG(), WarpCG(...), FusedCG(...)) or its name ("auto":
+            LaggedCholesky on the cpu device, FusedCG on CUDA; "lagged-cholesky", "cholesky",
+            "scipy-lagged-lu", "scipy-direct", "scipy-cg", "warp-cg", "fused-cg": that solver with
+            default options).
         newton_iterations: 1 = one linearised solve per step (SOFA); more = Newton iterations on
             the backward-Euler residual.
         max_speed: a node faster than this [m/s] (or NaN) means the step ran away.
@@ -95,7 +96,7 @@ class ImplicitEuler:
     # ------------------------------------------------------------ the linear solver's options, read through
     @property
     def linear_solver(self) -> str:
-        """The linear solver's name ("scipy-lagged-lu", "fused-cg", ...)."""
+        """The linear solver's name ("lagged-cholesky", "fused-cg", ...)."""
         return self.linear.name
 
     @property
@@ -118,7 +119,7 @@ class ImplicitEuler:
 
     @property
     def factorizations(self) -> int:
-        """Sparse factorisations so far (the scipy solvers; 0 for the others)."""
+        """Sparse factorisations so far (the host solvers; 0 for the others)."""
         return getattr(self.linear, "factorizations", 0)
 
     @property
@@ -248,7 +249,7 @@ class ImplicitEuler:
         its = 0
         for it in range(self.newton_iterations):
             if feedback is not None:
-                feedback.update_tensions(state_in.q, self.v_k, h, control.tensions)
+                feedback.update_tensions(state_in.q, self.v_k, h, control.tensions, first=(it == 0))
             self.assemble(state_in.q, self.v_k, self.y, control.tensions, h, first=(it == 0))
             if it == 0 and self.guess is not None:
                 self.guess.project(self.A, self.rhs, self.dv)

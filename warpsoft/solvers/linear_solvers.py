@@ -3,12 +3,17 @@
 Each class is first a set of options with a short signature; `ImplicitEuler` binds it
 (`bind(integrator)`: a copy with the solver's scratch, made once) and calls it every step.
 
-On the CPU (the Warp-assembled BSR matrix handed to scipy zero-copy):
-- `LaggedLU` (the CPU default): CG preconditioned by the sparse LU of an earlier step's matrix,
-  refactored when CG needs more than `refactor_iterations` iterations. The matrix changes only
-  through the element rotations, so the lagged factor is a strong preconditioner and the step
-  pays a factorisation only now and then; the result is converged to `tol` like any CG solve.
-- `Direct`: a fresh sparse LU every solve (exact).
+On the CPU:
+- `LaggedCholesky` (the CPU default): CG preconditioned by the sparse Cholesky factor of an
+  earlier step's matrix turned by the nodal rotations since (z = Q F^{-1} Q^T r), refreshed by a
+  renewal rule on the CG iteration counts (every step where a refresh costs less than a lag-one
+  solve). The factor is a 3x3-block Cholesky in Warp kernels on an ordering analysed once
+  (warpsoft.solvers.factorizations; qdldl, cholespy or SuperLU as options), and a whole CG solve is
+  one kernel launch; the result is converged to `tol` like any CG solve.
+- `Cholesky`: a fresh numeric factorisation every solve on the same analysis (exact).
+- `LaggedLU`: the former default, CG on a lagged SuperLU factor refactored after
+  `refactor_iterations` failed iterations (the Warp-assembled BSR matrix handed to scipy).
+- `Direct`: a fresh sparse LU (SuperLU) every solve (exact); the reference.
 - `ScipyCG`: CG with a block-Jacobi preconditioner.
 
 On a Warp device (the whole step stays there, so it can be captured in a CUDA graph):
@@ -18,7 +23,7 @@ On a Warp device (the whole step stays there, so it can be captured in a CUDA gr
 
 Soft robots make the step matrix stiffness-dominated (about 1700 block-Jacobi CG iterations per
 step on the SoftRobots trunk at h = 0.01 s and a relative tolerance of 1e-8), which is why the CPU
-default leans on a factorisation and the device one on a rotation-corrected dense inverse
+default leans on a rotated factorisation and the device one on a rotation-corrected dense inverse
 (warpsoft.solvers.preconditioners). docs/solvers.md lists every option with its measured effect.
 """
 from __future__ import annotations
@@ -28,14 +33,16 @@ import inspect
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import warp as wp
 import warp.sparse as wsp
 
 from warpsoft.errors import ModelError
 from warpsoft.kernels.preconditioner_products import count_solve
+from warpsoft.solvers.factorizations import FACTOR_BACKENDS, StepFactor
 from warpsoft.solvers.initial_guess import as_guess
-from warpsoft.solvers.preconditioners import as_preconditioner
+from warpsoft.solvers.preconditioners import NodalRotations, as_preconditioner
 
 
 @runtime_checkable
@@ -148,7 +155,8 @@ class Direct(_HostSolver):
 
 
 class LaggedLU(_HostSolver):
-    """CG preconditioned by the sparse LU of an earlier step's matrix (the CPU default).
+    """CG preconditioned by the sparse LU of an earlier step's matrix (the CPU default before
+    LaggedCholesky; BENCHMARKS.md compares them).
 
     Args:
         refactor_iterations: refactor (and solve exactly) when CG needs more iterations than this.
@@ -193,6 +201,311 @@ class LaggedLU(_HostSolver):
             if info != 0:  # the lagged factor is too old: refactor, solve exactly
                 x = self.factor(A).solve(b)
             xs.append(x)
+        return xs, its
+
+
+def _pcg(A, b, apply_P, tol, max_iterations):
+    """Preconditioned CG from zero to ||r|| <= tol ||b|| (scipy's test): (x, iterations, converged)."""
+    x = np.zeros_like(b)
+    limit = (tol * tol) * float(b @ b)
+    if limit == 0.0:
+        return x, 0, True
+    r = b.copy()
+    z = apply_P(r)
+    p = z.copy()
+    rz = float(r @ z)
+    for k in range(1, max_iterations + 1):
+        Ap = A @ p
+        alpha = rz / float(p @ Ap)
+        x += alpha * p
+        r -= alpha * Ap
+        if float(r @ r) <= limit:
+            return x, k, True
+        z = apply_P(r)
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x, max_iterations, False
+
+
+class _FactorSolver(_HostSolver):
+    """The solvers on a StepFactor (warpsoft.solvers.factorizations): the step matrix's pattern
+    analysed once, the numeric factorisation repeated."""
+
+    backend = "auto"
+
+    def _setup(self):
+        self._check_cpu()
+        self.factorizations = 0
+        self.step_factor = StepFactor(self.integrator.model, self.backend)
+
+    def refactor(self):
+        """Factor the step matrix as last assembled (counted in `factorizations`)."""
+        self.step_factor.refactor(self.integrator.A.values)
+        self.factorizations += 1
+
+    def _warp_vectors(self):
+        """(rhs, dv) as float64 Warp arrays: the integrator's own in a float64 model, else copies
+        (dv copied back by `_warp_done`)."""
+        integ = self.integrator
+        if integ.model.np_dtype == np.float64:
+            return integ.rhs, integ.dv
+        if getattr(self, "_rhs64", None) is None:
+            self._rhs64 = wp.zeros(integ.model.num_nodes, dtype=wp.vec3d, device=integ.model.device)
+            self._dv64 = wp.zeros_like(self._rhs64)
+        self._rhs64.assign(integ.rhs.numpy().astype(np.float64))
+        return self._rhs64, self._dv64
+
+    def _warp_done(self, dv):
+        integ = self.integrator
+        if dv is not integ.dv:
+            integ.dv.assign(dv.numpy().astype(integ.model.np_dtype))
+
+
+class Cholesky(_FactorSolver):
+    """A fresh numeric factorisation of every step's matrix on the pattern analysed once (sparse
+    LDL^T by QDLDL, or the other backends of warpsoft.solvers.factorizations): exact, no
+    tolerance, like Direct.
+
+    Args:
+        backend: "auto" (qdldl, else scipy's SuperLU with a warning), "qdldl", "cholespy" or
+            "superlu".
+    """
+
+    name = "cholesky"
+
+    def __init__(self, backend="auto"):
+        if backend not in FACTOR_BACKENDS:
+            raise ModelError(f"Cholesky: backend must be one of {FACTOR_BACKENDS}; got {backend!r}")
+        self.backend = backend
+
+    def options(self):
+        return dict(backend=self.backend)
+
+    def solve(self, device_side=False, b=None, x=None):
+        if self.step_factor.block is None or device_side or b is not None or x is not None:
+            return super().solve(device_side, b, x)
+        self.refactor()
+        rhs, dv = self._warp_vectors()
+        self.step_factor.block.solve_into(rhs, dv)
+        self._warp_done(dv)
+        return 0
+
+    def solve_many(self, rhs_list, x0=None):
+        self.refactor()
+        xs = self.step_factor.solve(np.column_stack(rhs_list))
+        return list(xs.T), 0
+
+
+#: Newton steps of the nodal rotations' polar factor in LaggedCholesky's preconditioner
+POLAR_NEWTON_STEPS = 4
+
+#: LaggedCholesky(refresh="auto") refreshing every step lets CG measure a lag-one solve again after this many
+PROBE_REFRESHES = 8
+
+#: the refresh policies of LaggedCholesky besides an iteration threshold
+REFRESH_POLICIES = ("auto", "never")
+
+#: multiply-adds of a numeric factorisation per multiply-add of a CG iteration at the same cost
+#: (the factorisation's inner loop runs faster than the iteration's sparse products and numpy
+#: calls), per backend; measured on the trunks (BENCHMARKS.md, bench_step)
+FACTOR_RATE = {"warp": 0.7, "qdldl": 0.6, "cholespy": 1.5, "superlu": 2.0}
+
+
+class LaggedCholesky(_FactorSolver):
+    """CG preconditioned by an earlier step's sparse factor, rotated to the current step (the CPU
+    default).
+
+    The step matrix changes mostly by the rotation of its elements, so the factor F of the step
+    matrix A_s of step s is turned to step t by the nodal rotations R (warpsoft.solvers.
+    preconditioners.NodalRotations): z = Q F^{-1} Q^T r with Q the block diagonal of R_t,i
+    R_s,i^T. A refresh factors the current matrix and solves with it exactly (0 iterations).
+
+    Args:
+        refresh: when to refactor. "auto" (default): when the last solve's CG iterations exceed
+            the mean cost per step since the last refresh, the refresh counted as `refactor_cost`
+            iterations (the renewal rule: a cycle is ended where its next step would cost more
+            than its average); every step where a solve right after a refresh took more
+            iterations than a refresh costs (small meshes: then it is `Cholesky`, re-measured
+            every PROBE_REFRESHES steps). An integer K: when the last solve took more than K
+            iterations.
+            "never": only where CG fails to converge in `max_iterations`.
+        refactor_cost: a numeric factorisation's cost in CG iterations (None: from the operation
+            counts of the factor and the backend's FACTOR_RATE, or 10 where the backend does not
+            show its factor).
+        rotate: turn the factor by the nodal rotations (False: the plain lagged factor).
+        backend: the factorisation (warpsoft.solvers.factorizations: "auto", "qdldl",
+            "cholespy", "superlu").
+        tol: relative residual tolerance of the CG solve (default 1e-8 in float64, 1e-5 in float32).
+        max_iterations: a CG solve that has not converged after this many iterations is
+            abandoned: refactor, solve exactly.
+    """
+
+    name = "lagged-cholesky"
+    default_tol = ITERATIVE_TOL
+
+    def __init__(self, refresh="auto", refactor_cost=None, rotate=True, backend="auto", tol=None, max_iterations=100):
+        if not (refresh in REFRESH_POLICIES or (isinstance(refresh, (int, np.integer)) and not isinstance(refresh, bool)
+                                                and refresh >= 1)):
+            raise ModelError(f"LaggedCholesky: refresh must be one of {REFRESH_POLICIES} or an iteration count >= 1; "
+                             f"got {refresh!r}")
+        if refactor_cost is not None and not (np.isfinite(refactor_cost) and refactor_cost > 0):
+            raise ModelError(f"LaggedCholesky: refactor_cost must be a positive number of CG iterations; got "
+                             f"{refactor_cost!r}")
+        if backend not in FACTOR_BACKENDS:
+            raise ModelError(f"LaggedCholesky: backend must be one of {FACTOR_BACKENDS}; got {backend!r}")
+        _check_tol(tol, max_iterations)
+        self.refresh = refresh if isinstance(refresh, str) else int(refresh)
+        self.refactor_cost = None if refactor_cost is None else float(refactor_cost)
+        self.rotate, self.backend, self.tol, self.max_iterations = bool(rotate), backend, tol, int(max_iterations)
+
+    def options(self):
+        return dict(refresh=self.refresh, refactor_cost=self.refactor_cost, rotate=self.rotate, backend=self.backend,
+                    tol=self.tol, max_iterations=self.max_iterations)
+
+    def _setup(self):
+        super()._setup()
+        integ = self.integrator
+        m = integ.model
+        # the preconditioner's rotations need not be exact: a few Newton steps of the polar factor, no SVD
+        self.rotations = NodalRotations(integ, newton=POLAR_NEWTON_STEPS) if self.rotate else None
+        self._R_factor = None  # the nodal rotations at the factored step (host, float64)
+        self._cost = self.refactor_cost
+        self._cycle_steps = 0  # solves since the last refresh
+        self._cycle_iterations = 0  # their CG iterations
+        self._last = None  # CG iterations per right-hand side of the last solve (None: refreshed)
+        self._first = None  # CG iterations of the last solve right after a refresh (lag one)
+        self._streak = 0  # refreshes in a row
+        # the whole CG in one Warp launch (the warp backend, one robot)
+        self._fast = self.step_factor.block is not None and m.batch_dof_offsets is None
+        if self.step_factor.block is not None:
+            N, dev = m.num_nodes, m.device
+            self._work = [wp.zeros(N, dtype=wp.vec3d, device=dev) for _ in range(4)]
+            self._result = wp.zeros(2, dtype=wp.int32, device=dev)
+            self._Rs = wp.zeros(N, dtype=wp.mat33d, device=dev)
+            self._R64 = None if m.np_dtype == np.float64 else wp.zeros(N, dtype=wp.mat33d, device=dev)
+
+    def _estimate_cost(self):
+        """refactor_cost=None: the factorisation's multiply-adds over a CG iteration's, at the
+        backend's FACTOR_RATE."""
+        counts = self.step_factor.operation_counts()
+        if counts is None:
+            return 10.0
+        flops, nnz_l = counts
+        m = self.integrator.model
+        iteration = 2.0 * nnz_l + 9.0 * int(m.offsets_np[-1]) + 30.0 * 3 * m.num_nodes
+        return max(1.0, FACTOR_RATE[self.step_factor.backend] * flops / iteration)
+
+    def _due(self, solves):
+        """Whether to refresh before `solves` solves of the current matrix (see `refresh`)."""
+        if not self.step_factor.ready:
+            return True
+        last = self._last
+        if last is None:
+            return solves == 1 and self._due_again()
+        if self.refresh == "never":
+            return False
+        if self.refresh != "auto":
+            return last > self.refresh
+        if solves > 1:  # m CG solves at about `last` iterations each, or one factorisation and m exact solves
+            return solves * last > self._cost + 0.5 * solves
+        return last > (self._cost + self._cycle_iterations) / (self._cycle_steps + 1)
+
+    def _due_again(self):
+        """The renewal rule for the step right after a refresh: refresh again (a cycle of one
+        step) where the last lag-one solve took more iterations than a refresh costs, but let CG
+        measure that again after PROBE_REFRESHES refreshes in a row."""
+        return (self.refresh == "auto" and self._first is not None and self._first > self._cost
+                and self._streak < PROBE_REFRESHES)
+
+    def _rotations_now(self):
+        """The current nodal rotations as a float64 Warp array (None unrotated)."""
+        if self.rotations is None:
+            return None
+        if self._R64 is None:
+            return self.rotations.R
+        self._R64.assign(self.rotations.R.numpy().astype(np.float64))
+        return self._R64
+
+    def _fresh(self):
+        self._streak = self._streak + 1 if self._last is None and self.step_factor.ready else 0
+        self.refactor()
+        if self._cost is None:
+            self._cost = self._estimate_cost()
+        if self.rotations is not None:
+            self._R_factor = self.rotations.R.numpy().astype(np.float64)
+            if self.step_factor.block is not None:
+                self._Rs.assign(self._R_factor)
+        self._cycle_steps = self._cycle_iterations = 0
+        self._last = None
+
+    def _record(self, iterations, solves):
+        if self._cycle_steps == 0 and solves == 1:
+            self._first = iterations
+        self._cycle_steps += 1
+        self._cycle_iterations += iterations
+        self._last = iterations / solves
+
+    def solve(self, device_side=False, b=None, x=None):
+        if not self._fast or device_side or b is not None or x is not None:
+            return super().solve(device_side, b, x)
+        integ = self.integrator
+        if self.rotations is not None:
+            self.rotations.update()
+        block = self.step_factor.block
+        rhs, dv = self._warp_vectors()
+        its = 0
+        if not self._due(1):
+            R = self._rotations_now()
+            block.pcg(self.step_factor.values64(integ.A.values), integ.A.offsets, integ.A.columns, rhs, dv, self._work,
+                      R, self._Rs if R is not None else None, self.tol, self.max_iterations, self._result)
+            its, ok = (int(v) for v in self._result.numpy())
+            if ok:
+                self._record(its, 1)
+                self._warp_done(dv)
+                return its
+        self._fresh()  # due, or the factor too old for this matrix: refresh, solve exactly
+        block.solve_into(rhs, dv)
+        self._warp_done(dv)
+        return its
+
+    def _preconditioner(self):
+        """z = Q F^{-1} Q^T r (Q = R_t R_s^T per node), or F^{-1} r unrotated, on host vectors."""
+        solve = self.step_factor.solve
+        if self.rotations is None:
+            return solve
+        R = self.rotations.R.numpy().astype(np.float64)
+        Q = np.matmul(R, self._R_factor.transpose(0, 2, 1))
+        N = Q.shape[0]
+        idx, ptr = np.arange(N, dtype=np.int32), np.arange(N + 1, dtype=np.int32)
+        Qb = sp.bsr_matrix((Q, idx, ptr), shape=(3 * N, 3 * N))
+        QTb = sp.bsr_matrix((np.ascontiguousarray(Q.transpose(0, 2, 1)), idx, ptr), shape=(3 * N, 3 * N))
+        return lambda r: Qb @ solve(QTb @ r)
+
+    def solve_many(self, rhs_list, x0=None):
+        """Solutions of A x = b for each host vector b and the CG iterations they took."""
+        integ = self.integrator
+        if self.rotations is not None:
+            self.rotations.update()
+        if self._due(len(rhs_list)):
+            self._fresh()
+            return list(self.step_factor.solve(np.column_stack(rhs_list)).T), 0
+        A = integ.step_matrix()
+        P = self._preconditioner()
+        xs, its = [], 0
+        offsets = integ.model.batch_dof_offsets
+        for b in rhs_list:
+            if offsets is not None:
+                x, k, ok = batched_pcg(A.tocsr(), b, P, offsets, self.tol, self.max_iterations)
+            else:
+                x, k, ok = _pcg(A, b, P, self.tol, self.max_iterations)
+            its += k
+            if not ok:  # the factor is too old for this matrix: refresh, solve exactly
+                self._fresh()
+                return list(self.step_factor.solve(np.column_stack(rhs_list)).T), its
+            xs.append(x)
+        self._record(its, len(rhs_list))
         return xs, its
 
 
@@ -398,22 +711,23 @@ class FusedCG(_DeviceCG):
 
 
 #: the string shortcuts of the linear solvers
-LINEAR_SOLVERS = {"scipy-lagged-lu": LaggedLU, "scipy-direct": Direct, "scipy-cg": ScipyCG, "warp-cg": WarpCG,
-                  "fused-cg": FusedCG}
+LINEAR_SOLVERS = {"lagged-cholesky": LaggedCholesky, "cholesky": Cholesky, "scipy-lagged-lu": LaggedLU,
+                  "scipy-direct": Direct, "scipy-cg": ScipyCG, "warp-cg": WarpCG, "fused-cg": FusedCG}
 
 
 def make(name="auto", device=None, **options) -> LinearSolver:
-    """The linear solver `name` (a key of LINEAR_SOLVERS, or "auto": LaggedLU on the cpu device,
-    FusedCG on CUDA) with `options` for its class, e.g. make("warp-cg", tol=1e-10). Direct is
-    exact: a `tol` given to it is ignored."""
+    """The linear solver `name` (a key of LINEAR_SOLVERS, or "auto": LaggedCholesky on the cpu
+    device, FusedCG on CUDA) with `options` for its class, e.g. make("warp-cg", tol=1e-10). Direct
+    and Cholesky are exact: a `tol` given to them is ignored."""
     if name == "auto":
         cuda = device is not None and not wp.get_device(device).is_cpu
-        name = "fused-cg" if cuda else "scipy-lagged-lu"
+        name = "fused-cg" if cuda else "lagged-cholesky"
     if name not in LINEAR_SOLVERS:
         raise ModelError(f"linear_solver must be 'auto', one of {tuple(LINEAR_SOLVERS)} or a linear-solver object "
-                         f"(warpsoft.solvers: LaggedLU(), Direct(), ScipyCG(), WarpCG(), FusedCG()); got {name!r}")
+                         f"(warpsoft.solvers: LaggedCholesky(), Cholesky(), LaggedLU(), Direct(), ScipyCG(), WarpCG(), "
+                         f"FusedCG()); got {name!r}")
     cls = LINEAR_SOLVERS[name]
-    if cls is Direct:  # exact: a tolerance (as for the solvers it stands in for in a comparison) is moot
+    if cls in (Direct, Cholesky):  # exact: a tolerance (as for the solvers they stand in for in a comparison) is moot
         options.pop("tol", None)
     unknown = sorted(set(options) - set(inspect.signature(cls).parameters))
     if unknown:

@@ -155,10 +155,15 @@ def rest_matrix(solver, h, robot_nodes):
 
 class NodalRotations:
     """R_i, one rotation per node: the polar factor of the volume-weighted sum of the rotations of
-    the tetrahedra around node i (the element rotations of the solver's last assembly, solver.rot)."""
+    the tetrahedra around node i (the element rotations of the solver's last assembly, solver.rot).
+    `newton`: None (default) the SVD-based polar factor with the model's polar_iterations
+    refinements, as the elements' own; an integer k: k Newton steps X <- (X + X^{-T}) / 2 from the
+    normalised sum instead (no SVD, several times cheaper; rotations near enough for a
+    preconditioner, kernels/block_cholesky.py polar_newton)."""
 
-    def __init__(self, solver):
+    def __init__(self, solver, newton=None):
         m = self.model = solver.model
+        self.newton = None if newton is None else int(newton)
         N, dev = m.num_nodes, m.device
         self.kernels = precond_kernels(m.scalar, m.scalar, 1)
         self.acc = wp.zeros(N, dtype=m.mat33, device=dev)
@@ -173,7 +178,12 @@ class NodalRotations:
         m, k = self.model, self.kernels
         self.acc.zero_()
         wp.launch(k["accumulate_rotations"], m.num_tets, device=m.device, inputs=[m.tets, self.weights, self.rot, self.acc])
-        wp.launch(k["nodal_rotations"], m.num_nodes, device=m.device, inputs=[self.acc, m.polar_iterations, self.R])
+        if self.newton is None:
+            wp.launch(k["nodal_rotations"], m.num_nodes, device=m.device, inputs=[self.acc, m.polar_iterations, self.R])
+        else:
+            from warpsoft.kernels.block_cholesky import polar_newton_kernel
+
+            wp.launch(polar_newton_kernel(m.scalar), m.num_nodes, device=m.device, inputs=[self.acc, self.newton, self.R])
 
 
 def robot_blocks(model):
