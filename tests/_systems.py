@@ -1,7 +1,7 @@
 """Shared test systems and helpers, imported by the test modules (no tests here).
 
 - the shared reference data: `SHARED`, `TRUNK_DIR`, `require_shared`, `shared_trunk_robot`;
-- `exact`: solver options for tests that need implicit steps solved to round-off;
+- `exact`: solver options for tests that need implicit steps solved to round-off (Cholesky on the CPU);
 - small beam robots: `beam` (the preconditioner, CG and initial-guess tests' beam),
   `batch_beam` and `batch_robots` (the batch and assembly tests' robots), `robot_and_basis`
   and `collocated_damping` (the feedback tests' two-cable beam and a dissipative gain);
@@ -59,11 +59,12 @@ def shared_trunk_robot(**kw):
 
 
 def exact(device):
-    """Solver options for tests that need the implicit step solved to round-off: the CPU
-    default is a (lagged-)LU solve; CUDA's CG needs a tight tolerance instead."""
-    from warpsoft.solvers import FusedCG
+    """Solver options for tests that need the implicit step solved to round-off: on the CPU a
+    fresh sparse Cholesky factorisation every step (the default's CG stops at 1e-8); CUDA's CG
+    needs a tight tolerance instead."""
+    from warpsoft.solvers import Cholesky, FusedCG
 
-    return {} if device == "cpu" else dict(linear_solver=FusedCG(tol=1e-12))
+    return dict(linear_solver=Cholesky()) if device == "cpu" else dict(linear_solver=FusedCG(tol=1e-12))
 
 
 # ----------------------------------------------------------------------------- beam robots
