@@ -291,8 +291,10 @@ class SoftRobot:
                              "supported region (robot.fix_box(...) or robot.fix_nodes(...))")
         k, labels = self.mesh.components()
         X = self.mesh.nodes
+        order = np.argsort(labels, kind="stable")  # the nodes of each piece, piece by piece
+        ends = np.cumsum(np.bincount(labels, minlength=k))
         for c in range(k):
-            members = np.flatnonzero(labels == c)
+            members = order[ends[c - 1] if c else 0:ends[c]]
             fixed = members[self.fixed_mask[members]]
             what = (f"piece {c} of {k} (nodes {_few(members)}, within {np.round(X[members].min(0), 6).tolist()}-"
                     f"{np.round(X[members].max(0), 6).tolist()} m)" if k > 1 else "the robot")
