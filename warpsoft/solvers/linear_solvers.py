@@ -402,22 +402,21 @@ class LaggedCholesky(_FactorSolver):
         if not self.step_factor.ready:
             return True
         last = self._last
-        if last is None:
-            return solves == 1 and self._due_again()
         if self.refresh == "never":
             return False
         if self.refresh != "auto":
-            return last > self.refresh
-        if solves > 1:  # m CG solves at about `last` iterations each, or one factorisation and m exact solves
-            return solves * last > self._cost + 0.5 * solves
+            return last is not None and last > self.refresh
+        if last is None:  # right after a refresh: expect the iterations of the last lag-one solve
+            if self._first is None or self._streak >= PROBE_REFRESHES:
+                return False  # let CG measure them (again)
+            expected = self._first
+        else:
+            expected = last
+        if solves > 1:  # m CG solves at about `expected` iterations each, or one factorisation and m exact solves
+            return solves * expected > self._cost + 0.5 * solves
+        if last is None:  # a cycle of one step (a refresh) against one of two (a refresh and a lag-one solve)
+            return expected > self._cost
         return last > (self._cost + self._cycle_iterations) / (self._cycle_steps + 1)
-
-    def _due_again(self):
-        """The renewal rule for the step right after a refresh: refresh again (a cycle of one
-        step) where the last lag-one solve took more iterations than a refresh costs, but let CG
-        measure that again after PROBE_REFRESHES refreshes in a row."""
-        return (self.refresh == "auto" and self._first is not None and self._first > self._cost
-                and self._streak < PROBE_REFRESHES)
 
     def _rotations_now(self):
         """The current nodal rotations as a float64 Warp array (None unrotated)."""
@@ -441,8 +440,8 @@ class LaggedCholesky(_FactorSolver):
         self._last = None
 
     def _record(self, iterations, solves):
-        if self._cycle_steps == 0 and solves == 1:
-            self._first = iterations
+        if self._cycle_steps == 0:
+            self._first = iterations / solves
         self._cycle_steps += 1
         self._cycle_iterations += iterations
         self._last = iterations / solves
