@@ -138,6 +138,29 @@ def block_cholesky_kernels():
         """x = Q A_s^{-1} Q^T b (one thread)."""
         apply_inverse(b, x, y, num_cols, perm, colptr, rowind, L, dinv, R, Rs, rotate)
 
+    @kernel(module_options=OPTIONS)
+    def solve_columns(B: wp.array2d(dtype=vec3), X: wp.array2d(dtype=vec3), Y: wp.array2d(dtype=vec3), num_cols: int,
+                      perm: wp.array(dtype=wp.int32), colptr: wp.array(dtype=wp.int32),
+                      rowind: wp.array(dtype=wp.int32), L: wp.array(dtype=mat33), dinv: wp.array(dtype=mat33)):
+        """X[c] = A^{-1} B[c] for each right-hand side c (one thread each; Y: their workspaces)."""
+        c = wp.tid()
+        for j in range(num_cols):
+            Y[c, j] = B[c, perm[j]]
+        for j in range(num_cols):
+            yj = dinv[j] * Y[c, j]
+            Y[c, j] = yj
+            for p in range(colptr[j], colptr[j + 1]):
+                i = rowind[p]
+                Y[c, i] = Y[c, i] - L[p] * yj
+        for jj in range(num_cols):
+            j = num_cols - 1 - jj
+            s = Y[c, j]
+            for p in range(colptr[j], colptr[j + 1]):
+                s = s - wp.transpose(L[p]) * Y[c, rowind[p]]
+            Y[c, j] = wp.transpose(dinv[j]) * s
+        for j in range(num_cols):
+            X[c, perm[j]] = Y[c, j]
+
     @wp.func
     def dot_all(a: wp.array(dtype=vec3), b: wp.array(dtype=vec3), n: int):
         s = scalar(0.0)
@@ -196,7 +219,7 @@ def block_cholesky_kernels():
                     p[i] = z[i] + beta * p[i]
             result[0] = k
 
-    return dict(vec3=vec3, mat33=mat33, factor=factor, solve=solve, pcg=pcg)
+    return dict(vec3=vec3, mat33=mat33, factor=factor, solve=solve, solve_columns=solve_columns, pcg=pcg)
 
 
 @functools.lru_cache(maxsize=None)

@@ -173,8 +173,8 @@ class BlockCholesky:
         self.W = wp.zeros(N, dtype=mat33, device=self.device)
         self.y = wp.zeros(N, dtype=vec3, device=self.device)
         self.info = wp.zeros(1, dtype=wp.int32, device=self.device)
-        self._b, self._x = wp.zeros(N, dtype=vec3, device=self.device), wp.zeros(N, dtype=vec3, device=self.device)
         self._no_rotation = wp.zeros(1, dtype=mat33, device=self.device)
+        self._many = None  # the several-right-hand-side solve's (B, X, Y)
         self.factor_blocks = float(np.sum(counts * (counts + 1) / 2.0))  # block products of one factorisation
         self.factored = False
 
@@ -201,16 +201,20 @@ class BlockCholesky:
             R if rot else self._no_rotation, Rs if rot else self._no_rotation, 1 if rot else 0])
 
     def solve(self, b):
-        """x = A^{-1} b for host vectors: b of shape (n,) or (n, k)."""
+        """x = A^{-1} b for host vectors: b of shape (n,) or (n, k) (one launch for all columns)."""
+        import warp as wp
+
         b = np.asarray(b, dtype=np.float64)
         cols = b.reshape(self.n, -1)
-        out = np.empty_like(cols)
-        bv, xv = self._b.numpy().reshape(-1), self._x.numpy().reshape(-1)
-        for k in range(cols.shape[1]):
-            bv[:] = cols[:, k]
-            self.solve_into(self._b, self._x)
-            out[:, k] = xv
-        return out.reshape(b.shape)
+        k = cols.shape[1]
+        if self._many is None or self._many[0].shape[0] != k:
+            vec3 = self.kernels["vec3"]
+            self._many = [wp.zeros((k, self.N), dtype=vec3, device=self.device) for _ in range(3)]
+        B, X, Y = self._many
+        B.numpy().reshape(k, self.n)[:] = cols.T
+        wp.launch(self.kernels["solve_columns"], k, device=self.device, inputs=[
+            B, X, Y, self.N, self.perm, self.colptr, self.rowind, self.L, self.dinv])
+        return np.ascontiguousarray(X.numpy().reshape(k, self.n).T).reshape(b.shape)
 
     def pcg(self, A, offsets, columns, b, x, work, R, Rs, tol, max_iterations, result):
         """A whole CG solve on Warp arrays (see kernels/block_cholesky.py `pcg`); `work`: four vec3

@@ -407,8 +407,8 @@ class LaggedCholesky(_FactorSolver):
         if self.refresh != "auto":
             return last is not None and last > self.refresh
         if last is None:  # right after a refresh: expect the iterations of the last lag-one solve
-            if self._first is None or self._streak >= PROBE_REFRESHES:
-                return False  # let CG measure them (again)
+            if self._first is None or (solves == 1 and self._streak >= PROBE_REFRESHES):
+                return False  # let CG measure them (again; one right-hand side is a cheap probe)
             expected = self._first
         else:
             expected = last
