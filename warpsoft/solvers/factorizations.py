@@ -11,10 +11,10 @@ Backends (`FACTOR_BACKENDS`):
 - "warp": `BlockCholesky`, a left-looking Cholesky factorisation in 3x3 node blocks in a Warp kernel
   on the CPU (kernels/block_cholesky.py), on a node ordering by AMD (QDLDL's, on the node graph)
   or, where qdldl does not import, reverse Cuthill-McKee; its solves and a whole CG solve
-  preconditioned by it are one kernel launch each. No library beyond Warp.
+  preconditioned by it are one kernel launch each. No library beyond Warp (and qdldl's AMD).
 - "qdldl": LDL^T of the upper triangle (QDLDL, Apache-2.0; a cvxpy dependency, prebuilt wheels for
   every platform cvxpy has): AMD ordering and elimination tree at the first factorisation, then
-  `update` refactors numerically on the same pattern. The fastest refresh measured (BENCHMARKS.md).
+  `update` refactors numerically on the same pattern (2-3.5x the warp backend's time).
 - "cholespy": CHOLMOD's supernodal Cholesky of the lower triangle (BSD); it has no numeric-only
   refactorisation (each refresh orders anew), but solves faster.
 - "superlu": scipy's SuperLU (symmetric mode, minimum-degree ordering), always available: the

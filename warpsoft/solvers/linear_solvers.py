@@ -264,13 +264,14 @@ class _FactorSolver(_HostSolver):
 
 
 class Cholesky(_FactorSolver):
-    """A fresh numeric factorisation of every step's matrix on the pattern analysed once (sparse
-    LDL^T by QDLDL, or the other backends of warpsoft.solvers.factorizations): exact, no
-    tolerance, like Direct.
+    """A fresh numeric factorisation of every step's matrix on the pattern analysed once (the
+    block Cholesky in Warp kernels, or another backend of warpsoft.solvers.factorizations):
+    exact, no tolerance, like Direct.
 
     Args:
-        backend: "auto" (qdldl, else scipy's SuperLU with a warning), "qdldl", "cholespy" or
-            "superlu".
+        backend: "auto" = "warp" (the block Cholesky in Warp kernels), "qdldl", "cholespy" or
+            "superlu" (warpsoft.solvers.factorizations; a library that does not import falls back to
+            "superlu" with a warning).
     """
 
     name = "cholesky"
@@ -307,10 +308,10 @@ PROBE_REFRESHES = 8
 #: the refresh policies of LaggedCholesky besides an iteration threshold
 REFRESH_POLICIES = ("auto", "never")
 
-#: multiply-adds of a numeric factorisation per multiply-add of a CG iteration at the same cost
-#: (the factorisation's inner loop runs faster than the iteration's sparse products and numpy
-#: calls), per backend; measured on the trunks (BENCHMARKS.md, bench_step)
-FACTOR_RATE = {"warp": 0.7, "qdldl": 0.6, "cholespy": 1.5, "superlu": 2.0}
+#: the time of a numeric factorisation's multiply-add over a CG iteration's, for the backends that
+#: show their factor's operation counts; measured on the 709-node and a 1628-node trunk (the warp
+#: backend: 0.86 and 0.56; qdldl: 0.58)
+FACTOR_RATE = {"warp": 0.7, "qdldl": 0.6}
 
 
 class LaggedCholesky(_FactorSolver):
@@ -329,13 +330,12 @@ class LaggedCholesky(_FactorSolver):
             than its average); every step where a solve right after a refresh took more
             iterations than a refresh costs (small meshes: then it is `Cholesky`, re-measured
             every PROBE_REFRESHES steps). An integer K: when the last solve took more than K
-            iterations.
-            "never": only where CG fails to converge in `max_iterations`.
+            iterations. "never": only where CG fails to converge in `max_iterations`.
         refactor_cost: a numeric factorisation's cost in CG iterations (None: from the operation
             counts of the factor and the backend's FACTOR_RATE, or 10 where the backend does not
             show its factor).
         rotate: turn the factor by the nodal rotations (False: the plain lagged factor).
-        backend: the factorisation (warpsoft.solvers.factorizations: "auto", "qdldl",
+        backend: the factorisation (warpsoft.solvers.factorizations: "auto" = "warp", "qdldl",
             "cholespy", "superlu").
         tol: relative residual tolerance of the CG solve (default 1e-8 in float64, 1e-5 in float32).
         max_iterations: a CG solve that has not converged after this many iterations is
