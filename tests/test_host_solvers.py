@@ -109,6 +109,19 @@ def test_refresh_policies_count_factorisations(references):
     assert cheap.factorizations >= 20  # a refresh cheaper than one iteration: nearly every step
 
 
+@pytest.mark.parametrize("solver", [LaggedCholesky, LaggedLU])
+def test_a_run_after_reset_repeats_the_first(references, solver):
+    """Simulator.reset makes the lagged solvers forget their factor: the second run's solves
+    are the first run's."""
+    robot, refs = references
+    q0, u, _, _ = refs["rest"]
+    sim = ws.Simulator(robot, dt=0.01, linear_solver=solver(), initial_positions=q0)
+    first = sim.run(0.2, tensions=u)
+    sim.reset(q0)
+    again = sim.run(0.2, tensions=u)
+    np.testing.assert_array_equal(again.positions, first.positions)
+
+
 def test_rotation_cuts_the_iterations_of_a_lagged_factor(references):
     robot, refs = references
     q0, u, _, _ = refs["rest"]

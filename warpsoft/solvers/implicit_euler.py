@@ -145,8 +145,13 @@ class ImplicitEuler:
     def reset_history(self):
         """Forget the earlier steps' solutions that the initial guess extrapolates from (after the state
         was set anew): the next two steps start from the last solution, the third from the line
-        through the last two, the later ones from the full extrapolation."""
+        through the last two, the later ones from the full extrapolation. A lagged host solver
+        forgets its factor too (its next solve refactors), so that a run after a reset repeats the
+        first one's solves."""
         self.step_counter[1:2].fill_(0)
+        forget = getattr(getattr(self, "linear", None), "forget", None)
+        if forget is not None:
+            forget()
 
     def prepare(self, h):
         """Build what a step of h [s] needs before it can run on the device alone (a device

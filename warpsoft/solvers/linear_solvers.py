@@ -175,6 +175,10 @@ class LaggedLU(_HostSolver):
     def options(self):
         return dict(refactor_iterations=self.refactor_iterations, tol=self.tol)
 
+    def forget(self):
+        """Drop the lagged factor: the next solve refactors (after the state was set anew)."""
+        self._lu = None
+
     def solve_many(self, rhs_list, x0=None, fresh=None):
         """Solutions of A x = b for each host vector b and the CG iterations they took. With more
         than one right-hand side (`fresh` None) or `fresh=True`, one fresh factorisation solves
@@ -377,6 +381,7 @@ class LaggedCholesky(_FactorSolver):
         self._last = None  # CG iterations per right-hand side of the last solve (None: refreshed)
         self._first = None  # CG iterations of the last solve right after a refresh (lag one)
         self._streak = 0  # refreshes in a row
+        self._stale = False  # forget() was called: refactor at the next solve
         # the whole CG in one Warp launch (the warp backend, one robot)
         self._fast = self.step_factor.block is not None and m.batch_dof_offsets is None
         if self.step_factor.block is not None:
@@ -385,6 +390,14 @@ class LaggedCholesky(_FactorSolver):
             self._result = wp.zeros(2, dtype=wp.int32, device=dev)
             self._Rs = wp.zeros(N, dtype=wp.mat33d, device=dev)
             self._R64 = None if m.np_dtype == np.float64 else wp.zeros(N, dtype=wp.mat33d, device=dev)
+
+    def forget(self):
+        """Drop the lagged factor and the refresh rule's counts: the next solve refactors, as the
+        first one did (after the state was set anew)."""
+        self._stale = True
+        self._cycle_steps = self._cycle_iterations = 0
+        self._last = self._first = None
+        self._streak = 0
 
     def _estimate_cost(self):
         """refactor_cost=None: the factorisation's multiply-adds over a CG iteration's, at the
@@ -399,7 +412,7 @@ class LaggedCholesky(_FactorSolver):
 
     def _due(self, solves):
         """Whether to refresh before `solves` solves of the current matrix (see `refresh`)."""
-        if not self.step_factor.ready:
+        if self._stale or not self.step_factor.ready:
             return True
         last = self._last
         if self.refresh == "never":
@@ -428,7 +441,8 @@ class LaggedCholesky(_FactorSolver):
         return self._R64
 
     def _fresh(self):
-        self._streak = self._streak + 1 if self._last is None and self.step_factor.ready else 0
+        self._streak = self._streak + 1 if self._last is None and self.step_factor.ready and not self._stale else 0
+        self._stale = False
         self.refactor()
         if self._cost is None:
             self._cost = self._estimate_cost()
