@@ -7,11 +7,15 @@ u = u0 + L xi_r whose stability is proven on the full-order linear model. It
 starts from a deformed shape (the equilibrium with a cable pulled, then
 released) and returns to the equilibrium. Runs, all from the same start:
 
-    open_loop      u = u0
+    open_loop      u = u0 (its certificate: the best rate L = 0 proves in the Lyapunov family)
     energy         the energy design (eq. 31): certified V' <= 0 (added damping)
-    extended       Theorem 2 (eq. 37) at the backed-off largest decay
-    extended_lqr   the gain Theorem 2 certifies nearest a reduced LQR gain
+    extended       the sampled-loop design at the run's dt (warpsoft.control.sampled): the Lyapunov
+                   member with the largest certifiable rate, the smallest gain at a backed-off rate
+    extended_lqr   the gain certified at that rate nearest a reduced LQR gain
     lqr            the reduced LQR gain itself (no guarantee; a baseline)
+
+Every controller runs as the causal sampled loop that the certificates cover: u_k from the state
+at the start of step k, held over the step.
 
 Outputs in --out: metrics.json, PNG figures (the analogues of the paper's
 figures 3-8), one USD file per run, and a printed summary table.
@@ -33,8 +37,10 @@ from warpsoft.io import metrics
 from warpsoft.io import plots
 from warpsoft.io import usd as wsusd
 from warpsoft.robots import read_sofa_cables
-from warpsoft.control.design import design_controller, lqr_gain
+from warpsoft.cli import check_scene_args, scene_main
+from warpsoft.control.design import design_controller, lqr_gain, open_loop_certificate
 from warpsoft.control.feedback import StateFeedback
+from warpsoft.control.lyapunov import Lyapunov
 
 RUNS = ("open_loop", "energy", "extended", "extended_lqr", "lqr")
 QUICK_RESOLUTION = (2, 12)  # (n_radial, n_axial) of the --quick trunk
@@ -48,7 +54,7 @@ def parser():
     p.add_argument("--dt", type=float, default=0.01, help="time step [s]")
     p.add_argument("--mesh", default=None, help="a volume mesh (.vtk/.vtu/.msh/.mesh) instead of the generated trunk")
     p.add_argument("--scale", type=float, default=None,
-                   help="factor to metres for --mesh (default: 1e-3 if the mesh is larger than 5 units, else 1)")
+                   help="metres per unit of --mesh and --cables (default 1: metres; 1e-3 for millimetres)")
     p.add_argument("--cables", default=None, help="JSON of cable routings {name: {all_points, indices_used}} [mesh units]")
     p.add_argument("--preset", default="softrobots", help="generated trunk resolution: softrobots (~700 nodes) or paper (~1550)")
     p.add_argument("--r-v", type=int, default=3, help="POD velocity modes")
@@ -72,16 +78,9 @@ def build_robot(args) -> ws.SoftRobot:
     mass) on the generated mesh (default) or on --mesh with --cables."""
     cables = None
     if args.mesh:
-        scale = args.scale
-        mesh = ws.TetMesh.load(args.mesh, scale=1.0 if scale is None else scale)
-        if scale is None:  # guess the unit from the extent; reload only when it is not metres
-            extent = np.ptp(mesh.nodes, axis=0).max()
-            scale = 1e-3 if extent > 5.0 else 1.0
-            if scale != 1.0:
-                print(f"# {args.mesh}: extent {extent:.4g} units, taken as millimetres (pass --scale to override)")
-                mesh = ws.TetMesh.load(args.mesh, scale=scale)
+        mesh = ws.TetMesh.load(args.mesh, scale=args.scale)  # SoftRobot warns if the size or mass is implausible
         if args.cables:
-            cables = read_sofa_cables(args.cables, scale=scale)
+            cables = read_sofa_cables(args.cables, scale=mesh.metadata["scale"])
     else:
         mesh = ws.mesh.trunk(resolution=QUICK_RESOLUTION) if args.quick else ws.mesh.trunk(preset=args.preset)
     return ws.trunk_robot(mesh, cables=cables)
@@ -95,12 +94,10 @@ def _x_history(tr, lin):
     return v, d
 
 
-def _energy_V(ctrl_eps, lin, v, d):
-    """V(x) = x^T P_eps x of Theorem 2 (eps = 0: twice the energy, eq. 24) along (T, n) histories."""
-    e = ctrl_eps
-    Mv, Md = (lin.M @ v.T).T, (lin.M @ d.T).T
-    Kd, Dd = (lin.K @ d.T).T, (lin.D @ d.T).T
-    return np.einsum("ti,ti->t", v, (1 + e) * Mv + e * Md) + np.einsum("ti,ti->t", d, e * Mv + (1 + e) * Kd + e * Dd)
+def _lyapunov_V(lyap, lin, v, d):
+    """V(x) = x^T P x of the certificates' Lyapunov member along (T, n) histories."""
+    x = np.hstack([v, d])
+    return np.einsum("ti,ti->t", x, (lyap.P(lin) @ x.T).T)
 
 
 def run_experiment(args, log=print):
@@ -110,6 +107,7 @@ def run_experiment(args, log=print):
     timings = {}
     t0 = time.perf_counter()
     robot = build_robot(args)
+    check_scene_args(args, robot)                      # --release-cable 99 etc. before the linearisation
     m = robot.num_cables
     u0 = np.full(m, args.pretension)
     lin = robot.linearize(u0)
@@ -142,14 +140,17 @@ def run_experiment(args, log=print):
     designs["energy"] = design_controller(lin, proj, lyapunov="energy", objective="nearest", target=lqr_L, u0=u0)
     timings["lmi_energy_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    designs["extended"] = design_controller(lin, proj, lyapunov="extended", decay="max", u0=u0)
+    # the loop that runs: sampled at dt, u held over each step; the Lyapunov member is searched
+    designs["extended"] = design_controller(lin, proj, decay="max", u0=u0, dt=args.dt)
     timings["lmi_extended_s"] = time.perf_counter() - t
-    eps = designs["extended"].eps
+    lyap = Lyapunov(**designs["extended"].certificate.lyapunov)
     t = time.perf_counter()
-    designs["extended_lqr"] = design_controller(lin, proj, lyapunov="extended", eps=eps, decay="max",
-                                                objective="nearest", target=lqr_L, u0=u0)
+    designs["extended_lqr"] = design_controller(lin, proj, lyapunov=lyap, decay=designs["extended"].decay,
+                                                objective="nearest", target=lqr_L, u0=u0, dt=args.dt)
     timings["lmi_extended_lqr_s"] = time.perf_counter() - t
-    ol_rate = ws.open_loop_decay(lin, eps)
+    t = time.perf_counter()
+    ol_cert = open_loop_certificate(lin, proj, dt=args.dt)   # the member best for L = 0
+    timings["open_loop_certificate_s"] = time.perf_counter() - t
 
     # the start: the equilibrium with one cable pulled, then released
     u_pull = u0.copy()
@@ -159,23 +160,21 @@ def run_experiment(args, log=print):
     trajs, results = {}, {}
     for name in RUNS:
         sim = ws.Simulator(robot, dt=args.dt, device=args.device, pull_only=args.pull_only,
-                           initial_positions=q_start)
+                           initial_positions=q_start, on_inversion="warn" if name == "lqr" else "raise")
         if name == "open_loop":
             source = u0
         else:
             c = designs[name]
-            source = StateFeedback(sim, c.L, c.Wv, c.Wd, lin.free_dofs, lin.q0, u0)
+            source = StateFeedback(sim, c.L, c.Wv, c.Wd, lin.free_dofs, lin.q0, u0)  # causal, held over the step
         t = time.perf_counter()
         tr = sim.run(args.duration, tensions=source, progress=progress)
         wall = time.perf_counter() - t
         trajs[name] = tr
         v, d = _x_history(tr, lin)
         s = metrics.summary(tr.times, d, v, tr.tensions, u0=u0)
-        if name == "open_loop":
-            cert = dict(kind=f"open loop, extended V (eq. 32) at eps = {eps:.4g}", lam=ol_rate, verified=True)
-        else:
-            cc = designs[name].certificate
-            cert = dict(kind=cc.kind, lam=cc.lam, verified=bool(cc.verified), method=cc.method, margin=cc.margin)
+        cc = ol_cert if name == "open_loop" else designs[name].certificate
+        cert = dict(kind=cc.kind, lam=cc.rate if cc.kind != "none" else None, verified=bool(cc.verified),
+                    method=cc.method, margin=cc.margin, dt=cc.dt)
         saturated = tr.info.get("saturated_steps", 0) + tr.info.get("clamped_steps", 0)
         usd_path = out / f"{name}.usdc"
         wsusd.write(tr, usd_path, fps=args.fps, name="trunk")
@@ -190,9 +189,13 @@ def run_experiment(args, log=print):
             lmi_wall_s=timings.get(f"lmi_{name}_s", 0.0), simulation_wall_s=wall, usd=str(usd_path),
             V0=None, d0_norm_m=s["d0_norm_m"], final_d_norm_m=s["final_d_norm_m"],
         )
-        Vt = _energy_V(eps, lin, v, d)
+        Vt = _lyapunov_V(lyap, lin, v, d)
         results[name]["V0"] = float(Vt[0])
         results[name]["V_final_over_V0"] = float(Vt[-1] / Vt[0])
+        results[name]["measured_decay"] = metrics.decay_rate(tr.times, Vt)
+        results[name]["measured_over_certified"] = (
+            results[name]["measured_decay"] / cert["lam"] if cert["lam"] and results[name]["measured_decay"] else None)
+        results[name]["inverted_steps"] = int(tr.info.get("inverted_steps", 0))
         log(f"  {name:13s} settles in {s['settling_time_s']:6.2f} s ({wall:.1f} s wall)")
 
     # figures
@@ -216,9 +219,9 @@ def run_experiment(args, log=print):
                    r_v=args.r_v, r_d=args.r_d, mesh=args.mesh or f"ws.mesh.trunk(preset={args.preset!r})",
                    dt=args.dt, duration=args.duration, device=args.device, u0=u0.tolist(),
                    release=dict(cable=robot.cables[args.release_cable].name, tension=args.release_tension)),
-        lmi=dict(eps=eps, open_loop_decay=ol_rate, unknowns=int(m * (args.r_v + args.r_d)),
-                 max_decay=designs["extended"].info.get("max_decay"),
-                 eps_choice=designs["extended"].info.get("eps_choice")),
+        lmi=dict(lyapunov=lyap.as_dict(), open_loop_decay=ol_cert.rate, unknowns=int(m * (args.r_v + args.r_d)),
+                 dt=args.dt, max_decay=designs["extended"].info.get("max_decay"),
+                 lyapunov_choice=designs["extended"].info.get("lyapunov_choice")),
         pod=dict(inner_product=args.pod_inner_product, captured_energy=[float(c) for c in proj.captured_energy()]),
         timings=timings,
     )
@@ -239,19 +242,19 @@ def _json_default(x):
 
 def summary_table(results) -> str:
     head = f"{'run':14s} {'settle [s]':>10s} {'overshoot':>9s} {'osc.':>5s} {'peak|du| [N]':>12s} " \
-           f"{'certified lambda':>16s} {'verified':>8s}"
+           f"{'certified lambda':>16s} {'measured':>8s} {'verified':>8s}"
     lines = [head, "-" * len(head)]
     for name, r in results.items():
         lam = r["certified_decay"]
         lines.append(f"{name:14s} {r['settling_time_s']:10.2f} {r['overshoot']:9.3f} {r['oscillations']:5d} "
                      f"{(r['peak_abs_du_N'] or 0.0):12.4f} {('%.4g' % lam) if lam is not None else 'none':>16s} "
+                     f"{('%.4g' % r['measured_decay']) if r.get('measured_decay') else '-':>8s} "
                      f"{str(r['certificate_verified']):>8s}")
     return "\n".join(lines)
 
 
 def main(argv=None):
-    args = parser().parse_args(argv)
-    return run_experiment(args)
+    return scene_main(parser(), run_experiment, argv)   # one-line errors, options checked up front
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ def test_implicit_feedback_solves_the_coupled_step_exactly():
     Lg = collocated_damping(lin, Wb, 5.0)
     q_start = robot.equilibrium([0.3, 0.1]).positions
     sim = ws.Simulator(robot, dt=0.01, initial_positions=q_start, linear_solver="scipy-direct")
-    fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0)
+    fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0, implicit=True)
     v_n = sim.velocities()
     sim.step(feedback=fb)
     v1 = sim.velocities()
@@ -68,6 +68,7 @@ def test_stiff_feedback_explicit_diverges_implicit_converges():
     assert d[-1] < 0.5 * d[0]
     # resolved: a run at a ten times smaller step gives nearly the same trajectory
     sim = ws.Simulator(robot, dt=0.001, initial_positions=q_start)
-    fine = sim.run(1.0, tensions=StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0), record_every=10)
+    fine = sim.run(1.0, tensions=StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0, implicit=True),
+                   record_every=10)
     df = np.linalg.norm((fine.positions - lin.q0.reshape(-1, 3)).reshape(len(fine.times), -1), axis=1)
     assert np.max(np.abs(df - d)) < 0.1 * d[0]

@@ -373,7 +373,7 @@ def test_choose_eps_beats_grid_and_is_reported():
     assert P_ok
     mu = sla.eigh(-lmi.sym_PA(lin, ch.eps).toarray(), dense_P(lin, ch.eps), eigvals_only=True)[0]
     assert ch.rate == pytest.approx(mu, rel=1e-5)
-    c = design_controller(lin, proj)                   # eps=None -> choose_eps, reported
+    c = design_controller(lin, proj, eps="choose")     # the paper's search, reported
     assert "eps_choice" in c.info and c.eps == pytest.approx(c.info["eps_choice"]["eps"])
 
 

@@ -31,27 +31,29 @@ def coarse():
     return robot, lin, proj
 
 
-def V_of(lin, eps, v, d):
+def V_of(lyap, lin, v, d):
+    """V = s (v^T M v + 2 c v^T M d + d^T ((1 + z_k) K + c D + z_m M) d), written out here."""
+    s, c, zm, zk = (lyap[k] for k in ("scale", "c", "z_m", "z_k"))
     Mv, Md, Kd, Dd = lin.M @ v, lin.M @ d, lin.K @ d, lin.D @ d
-    return v @ ((1 + eps) * Mv + eps * Md) + d @ (eps * Mv + (1 + eps) * Kd + eps * Dd)
+    return s * (v @ Mv + 2 * c * (v @ Md) + d @ ((1 + zk) * Kd + c * Dd + zm * Md))
 
 
 def test_nonlinear_closed_loop_follows_the_certified_decay(coarse, tmp_path):
     robot, lin, proj = coarse
-    ctrl = ws.design_controller(lin, proj, lyapunov="extended")
+    dt = 0.01
+    ctrl = ws.design_controller(lin, proj, lyapunov="extended", dt=dt)  # the sampled loop that runs
     lam = ctrl.certificate.lam
     assert ctrl.certificate.verified and lam > 0
     # a small initial deformation, where the linear model holds
     u = np.zeros(robot.num_cables)
     u[0] = 0.01
     q_start = robot.equilibrium(u, guess=lin.q0.reshape(-1, 3)).positions
-    dt = 0.01
     sim = ws.Simulator(robot, dt=dt, initial_positions=q_start)
     tr = sim.run(2.0, tensions=ctrl)  # the controller runs as a per-step device kernel
     T = len(tr.times)
     v = tr.velocities.reshape(T, -1)[:, lin.free_dofs]
     d = (tr.positions.reshape(T, -1) - lin.q0)[:, lin.free_dofs]
-    V = np.array([V_of(lin, ctrl.eps, v[k], d[k]) for k in range(T)])
+    V = np.array([V_of(ctrl.certificate.lyapunov, lin, v[k], d[k]) for k in range(T)])
     bound = V[0] * np.exp(-lam * tr.times)
     # tolerance: 10% for the nonlinearity and backward Euler's (1 + lam h)^-k in place of exp(-lam t)
     assert np.all(V <= 1.10 * bound), np.max(V / bound)

@@ -150,7 +150,7 @@ def test_device_side_implicit_feedback_matches_the_host_woodbury_solve(device, g
     for name, opts in (("lu", dict(linear_solver="scipy-direct")),
                        ("device", dict(device=device, linear_solver=make(solver, tol=1e-12), graph=graph))):
         sim = ws.Simulator(robot, dt=0.01, initial_positions=q_start, **opts)
-        fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0)
+        fb = StateFeedback(sim, Lg, Wb, Wb, lin.free_dofs, lin.q0, lin.u0, implicit=True)
         # with warp-cg every step's Woodbury solve is device work, captured or not
         runs[name] = sim.run(0.2, tensions=fb)
         assert (len(sim._graphs) == 2) is (graph and name == "device")

@@ -30,6 +30,7 @@ for large n, never a Lanczos estimate.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -39,20 +40,27 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from warpsoft.control import lmi
-from warpsoft.errors import LMIInfeasible
+from warpsoft.control import lmi, sampled
+from warpsoft.control.lyapunov import Lyapunov, as_lyapunov
+from warpsoft.control.search import choose_eps, choose_lyapunov
+from warpsoft.errors import InvalidEps, LMIInfeasible, ModelError
 
-__all__ = ["Certificate", "Controller", "EpsChoice", "design_controller", "open_loop_decay",
-           "choose_eps", "lqr_gain", "certify", "closed_loop_stability", "reduced_model"]
+log = logging.getLogger("warpsoft")
+
+__all__ = ["Certificate", "Controller", "design_controller", "open_loop_decay", "open_loop_certificate",
+           "choose_eps", "choose_lyapunov", "lqr_gain", "certify", "closed_loop_stability", "reduced_model",
+           "check_sampling", "OBJECTIVES"]
 
 
 @dataclass
 class Certificate:
     """What a controller is proved to do.
 
-    kind: "extended (37)", "energy (31)", or "none" (LQR baseline).
-    lam: the certified decay rate lambda of V (V' <= -lam V; the state norm decays at lam / 2);
-        0.0 for the energy design.
+    kind: "extended (37)" (V = x^T P x with P of the Lyapunov family, continuous time),
+        "sampled" (the same V along the sampled loop at dt), "energy (31)", "open loop" (L = 0),
+        or "none" (LQR baseline).
+    lam: the certified decay rate lambda of V (V' <= -lam V, or V(x_{k+1}) <= e^{-lam dt} V(x_k)
+        for the sampled loop; the state norm decays at lam / 2); 0.0 for the energy design.
     margin: extended: the check passed at lam + margin (V' <= -(lam + margin) V); energy: the
         fraction theta of the damping kept (V' <= -2 theta v^T D v).
     verified: whether the independent full-order check passed.
@@ -66,6 +74,13 @@ class Certificate:
     verified: bool
     method: str
     details: dict = field(default_factory=dict)
+    dt: float | None = None          # the sampling time [s] the certificate is for (None: continuous)
+    lyapunov: dict | None = None     # the Lyapunov member (warpsoft.control.lyapunov.Lyapunov.as_dict())
+
+    @property
+    def rate(self):
+        """The certified rate of V including the checked margin: lam + margin (0 for the energy)."""
+        return 0.0 if self.kind.startswith("energy") else float(self.lam + self.margin)
 
     def __post_init__(self):
         self.details = _jsonable(self.details)     # plain JSON types: save/load round-trips
@@ -98,7 +113,9 @@ class Controller:
 
     Sign: u = +L xi_r (python-control's u = -K x corresponds to L = -K).
     decay: the certified rate lambda of V (None for the LQR baseline); the state's norm decays
-    at decay / 2. eps: the Lyapunov parameter of eq. (32) (0 for the energy design).
+    at decay / 2. eps: the paper's parameter of eq. (32) when V is a P_eps (0 for the energy
+    design), else None; the Lyapunov member is ``certificate.lyapunov``. ``dt``: the sampling time
+    [s] the certificate is for (None: a continuous-time certificate).
     """
 
     L: np.ndarray
@@ -115,14 +132,24 @@ class Controller:
     free_dofs: np.ndarray | None = None  # the linear model's free DOFs (3 * node + axis)
     q_eq: np.ndarray | None = None  # (3N,) equilibrium positions [m] where the model was linearised
 
-    def feedback_for(self, simulator, implicit=True, u_min=-np.inf, u_max=np.inf):
+    @property
+    def dt(self):
+        return self.certificate.dt
+
+    def feedback_for(self, simulator, implicit=False, u_min=-np.inf, u_max=np.inf, allow_other_dt=False):
         """The per-step device feedback of this controller in `simulator` (so that
-        ``simulator.run(T, tensions=ctrl)`` runs the closed loop); see warpsoft.control.feedback."""
+        ``simulator.run(T, tensions=ctrl)`` runs the closed loop); see warpsoft.control.feedback.
+
+        Causal by default: u_k from the state at the start of the step, held over it (the loop the
+        sampled certificate covers). ``implicit=True`` applies the law at the step's own end state
+        (non-causal: no real controller can). A controller certified for one dt is refused in a
+        simulator at another (``ModelError``) unless ``allow_other_dt=True`` (then a warning)."""
         from warpsoft.control.feedback import StateFeedback
 
         if self.free_dofs is None or self.q_eq is None:
             raise ValueError("this controller does not know its linear model's free_dofs and q0 (it was designed "
                              "from a model without them); build ws.StateFeedback(sim, L, Wv, Wd, free_dofs, q0, u0)")
+        check_sampling(self, simulator.dt, implicit, allow_other_dt)
         return StateFeedback(simulator, self.L, self.Wv, self.Wd, self.free_dofs, self.q_eq, self.u0,
                              u_min=u_min, u_max=u_max, implicit=implicit)
 
@@ -170,7 +197,7 @@ class Controller:
 
     def save(self, path):
         np.savez(path, L=self.L, Vv=self.Vv, Vd=self.Vd, Wv=self.Wv, Wd=self.Wd, u0=self.u0,
-                 decay=np.nan if self.decay is None else self.decay, eps=self.eps,
+                 decay=np.nan if self.decay is None else self.decay, eps=np.nan if self.eps is None else self.eps,
                  free_dofs=np.zeros(0, int) if self.free_dofs is None else self.free_dofs,
                  q_eq=np.zeros(0) if self.q_eq is None else self.q_eq,
                  meta=json.dumps(_jsonable(dict(certificate=self.certificate.as_dict(),
@@ -184,10 +211,33 @@ class Controller:
         c["lam"] = c.pop("lambda")
         decay = float(z["decay"])
         return cls(L=z["L"], Vv=z["Vv"], Vd=z["Vd"], Wv=z["Wv"], Wd=z["Wd"], u0=z["u0"],
-                   decay=None if math.isnan(decay) else decay, eps=float(z["eps"]),
+                   decay=None if math.isnan(decay) else decay,
+                   eps=None if math.isnan(float(z["eps"])) else float(z["eps"]),
                    certificate=Certificate(**c), lyapunov=meta["lyapunov"], info=meta["info"],
                    free_dofs=z["free_dofs"] if "free_dofs" in z.files and z["free_dofs"].size else None,
                    q_eq=z["q_eq"] if "q_eq" in z.files and z["q_eq"].size else None)
+
+
+def check_sampling(ctrl, dt, implicit=False, allow_other_dt=False):
+    """Refuse (ModelError) a controller certified for the sampled loop at one dt run at another
+    dt, or run implicitly (a loop its certificate does not cover); warn instead with
+    allow_other_dt=True."""
+    cdt = getattr(ctrl.certificate, "dt", None)
+    if cdt is None:
+        return
+    problem = None
+    if abs(float(dt) - cdt) > 1e-9 * cdt:
+        problem = (f"this controller's certificate is for the sampled loop at dt = {cdt:g} s, and the simulator "
+                   f"steps at dt = {float(dt):g} s")
+    elif implicit:
+        problem = (f"this controller's certificate is for the causal sampled loop at dt = {cdt:g} s, not for the "
+                   "implicit (non-causal) feedback")
+    if problem is None:
+        return
+    if not allow_other_dt:
+        raise ModelError(problem + ": design it for this dt (design_controller(..., dt=...)) or pass "
+                                   "allow_other_dt=True to run it uncertified")
+    log.warning("%s: the run is NOT covered by the certificate", problem)
 
 
 def _attach(ctrl, lin):
@@ -199,107 +249,103 @@ def _attach(ctrl, lin):
 
 
 # ----------------------------------------------------------------------------------------------
-def open_loop_decay(lin, eps):
-    """The largest rate lambda that L = 0 certifies: V' <= -lambda V with V = x^T P_eps x.
+def open_loop_decay(lin, eps=None, *, family="P_c+", dt=None, lyapunov=None):
+    """The largest rate lambda [1/s] that L = 0 certifies: V' <= -lambda V (or, with dt, the
+    sampled V(x_{k+1}) <= e^{-lambda dt} V(x_k)).
 
-    The smallest generalised eigenvalue of (-sym(P_eps A), P_eps) (eq. 34), bracketed by exact
-    factorisation tests (``warpsoft.control.lmi.open_loop_decay``). lambda is the rate of V; the state's
-    norm decays at lambda / 2. eps = 0 (energy) gives 0.
+    With no argument: the best certified rate of the default Lyapunov family ("P_c+",
+    warpsoft.control.lyapunov; parameters from :func:`warpsoft.control.search.choose_lyapunov`),
+    decided exactly on the full model. ``eps``: the paper's P_eps (eq. 32; eps = 0 the energy,
+    rate 0). ``lyapunov``: a given :class:`Lyapunov`. The rate is that of V; the state's norm decays
+    at lambda / 2. The smallest generalised eigenvalue of (-sym(P A), P) (eq. 34), bracketed by exact
+    factorisation tests (``warpsoft.control.lmi.open_loop_decay``).
     """
-    return lmi.open_loop_decay(lin, eps)
-
-
-@dataclass
-class EpsChoice:
-    """Result of :func:`choose_eps`: the eps with the best open-loop certified rate."""
-
-    eps: float
-    rate: float
-    evaluated: list          # (eps, rate estimate or None where P_eps is not > 0)
-    at_bound: bool
-
-
-def choose_eps(lin, eps_range=(1e-3, 1e3), n_grid=13, refine_iter=8):
-    """1-D search for the eps whose V = x^T P_eps x certifies the best rate (default eps).
-
-    Any eps > 0 with P_eps > 0 is admissible for Theorem 2 (the appendix's bound (33) is only
-    sufficient). With P_eps fixed the feedback barely moves the certified rate, so the search
-    maximises the open-loop rate mu_1(eps) (:func:`open_loop_decay`): a log-spaced grid over
-    ``eps_range`` (points with P_eps not > 0 are skipped, checked exactly), then a bounded
-    golden-section refinement in log(eps) around the best point; the returned rate is the
-    exactly bracketed one at the chosen eps. ``at_bound`` tells when the best is at the end of
-    the range.
-    """
-    from scipy.optimize import minimize_scalar
-
-    evaluated = []
-    cache = {}
-
-    def rate(e):
-        if e in cache:
-            return cache[e]
-        try:
-            lmi.check_p_eps(lin, e, find_limit=False)
-            val = float(lmi.pencil_eigs(lin, e, 1)[0])
-        except (lmi.InvalidEps, lmi.Undecided, ValueError, RuntimeError):
-            val = None
-        cache[e] = val
-        evaluated.append((float(e), val))
-        return val
-
-    grid = np.geomspace(eps_range[0], eps_range[1], n_grid)
-    vals = [rate(e) for e in grid]
-    ok = [i for i, v in enumerate(vals) if v is not None]
-    if not ok:
-        raise LMIInfeasible(f"no eps in {eps_range} gives P_eps > 0")
-    i = max(ok, key=lambda j: vals[j])
-    at_bound = i in (0, n_grid - 1)
-    best_e, best_v = grid[i], vals[i]
-    if not at_bound and refine_iter > 0:
-        lo, hi = math.log(grid[i - 1]), math.log(grid[i + 1])
-
-        def f(t):
-            v = rate(math.exp(t))
-            return np.inf if v is None else -v
-        res = minimize_scalar(f, bounds=(lo, hi), method="bounded",
-                              options=dict(maxiter=refine_iter, xatol=0.02))
-        if np.isfinite(res.fun) and -res.fun > best_v:
-            best_e, best_v = math.exp(res.x), -res.fun
-    exact = lmi.open_loop_decay(lin, float(best_e))
-    return EpsChoice(float(best_e), float(exact), evaluated, bool(at_bound))
+    if lyapunov is None:
+        lyapunov = Lyapunov.paper(eps) if eps is not None else choose_lyapunov(lin, family=family,
+                                                                                closed_loop=False).lyapunov
+    if dt is not None:
+        return sampled.sampled_open_loop_decay(lin, lyapunov, float(dt))
+    return lmi.open_loop_decay(lin, lyapunov)
 
 
 # ----------------------------------------------------------------------------------------------
-def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0):
+def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, *, dt=None, dense=False):
     """Independent full-order check of a given gain; returns a :class:`Certificate` (no raise).
 
-    extended: A_cl^T P_eps + P_eps A_cl + (decay + margin) P_eps < 0 (eq. 37 at decay, with the
-    margin), decided by ``lmi.check_extended``. energy: L_d = 0 and 2(1 - margin) D -
-    sym(H^T L_v Wv^T) > 0 (``lmi.check_energy``); decay must be 0.
+    lyapunov: a :class:`Lyapunov` member, "extended" with the paper's ``eps``, or "energy".
+    extended: P > 0 (re-checked exactly) and A_cl^T P + P A_cl + (decay + margin) P < 0 (eq. 37 for
+    P_eps), decided by ``lmi.check_extended``; with ``dt``: the sampled loop's
+    V(x_{k+1}) <= e^{-(decay + margin) dt} V(x_k) (``sampled.check_sampled``).
+    energy: K > 0, L_d = 0 and 2(1 - margin) D - sym(H^T L_v Wv^T) > 0 (``lmi.check_energy``);
+    decay must be 0. ``dense=True``: also the dense cross-check at any size (2n x 2n in memory).
     """
     Wv = np.asarray(proj.Wv, float)
     L = np.atleast_2d(np.asarray(L, float))
     rv = Wv.shape[1]
-    if lyapunov == "extended":
-        chk = lmi.check_extended(lin, lmi._W_of(proj), L, eps, decay, margin)
-        return Certificate("extended (37)", float(decay), float(margin), chk.ok, chk.method,
-                           dict(chk.details, eps=float(eps),
-                                statement=f"V = x^T P_eps x, V' <= -{decay + margin:.6g} V along "
-                                          "the full-order linear closed loop; the state norm "
-                                          f"decays at {(decay + margin) / 2:.6g}"))
-    if lyapunov == "energy":
+    dense_max = np.inf if dense else 800
+    if not np.isfinite(decay) or decay < 0 or not np.isfinite(margin) or margin < 0:
+        return Certificate("none", float(decay), float(margin), False, "not checked",
+                           dict(reason=f"decay and margin must be finite and >= 0 (got {decay!r}, {margin!r}): a "
+                                       "certificate of decrease, not of growth"))
+    if not np.all(np.isfinite(L)):
+        return Certificate("none", float(decay), float(margin), False, "not checked",
+                           dict(reason="the gain has non-finite entries"))
+    if isinstance(lyapunov, str) and lyapunov == "energy":
+        lyap = Lyapunov.energy()
+    elif isinstance(lyapunov, str) and lyapunov == "extended":
+        if eps is None:
+            raise ValueError("certify(lyapunov='extended') needs eps= (the paper's P_eps) or pass a Lyapunov member")
+        lyap = Lyapunov.paper(eps)
+    elif isinstance(lyapunov, Lyapunov):
+        lyap = lyapunov
+    else:
+        raise ValueError(f"lyapunov must be a Lyapunov member, 'extended' or 'energy', got {lyapunov!r}")
+    try:
+        pcheck = lmi.check_lyapunov(lin, lyap)
+    except InvalidEps as e:
+        return Certificate("none", float(decay), float(margin), False, "P > 0 failed", dict(reason=str(e)),
+                           dt, lyap.as_dict())
+    if lyap.is_energy:
         if decay:
             return Certificate("energy (31)", float(decay), float(margin), False,
-                               "not checked", dict(reason="(31) certifies no rate > 0"))
+                               "not checked", dict(reason="(31) certifies no rate > 0"), None, lyap.as_dict())
         chk = lmi.check_energy(lin, Wv, L[:, :rv], L[:, rv:], margin)
         return Certificate(
-            "energy (31)", 0.0, float(margin), chk.ok, chk.method,
-            dict(chk.details, statement=(
+            "energy (31)", 0.0, float(margin), chk.ok, chk.method + "; K > 0 by a positive-pivot LDL^T",
+            dict(chk.details, positive_definite=pcheck, statement=(
                 "V = energy (eq. 24): V' = -v^T (2D - sym(H^T L_v Wv^T)) v <= "
                 f"-{2 * margin:.3g} v^T D v <= 0 (added damping; L_d = 0). Asymptotic stability "
                 "by LaSalle (V' = 0 forces v = 0, then K d = 0). No decay rate is certified: "
-                "V' has no d-d term.")))
-    raise ValueError(f"lyapunov must be 'extended' or 'energy', got {lyapunov!r}")
+                "V' has no d-d term.")), None, lyap.as_dict())
+    rate = decay + margin
+    if dt is None:
+        chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, decay, margin, dense_max=dense_max)
+        statement = (f"{lyap.describe()}: V' <= -{rate:.6g} V along the full-order linear closed loop; the state "
+                     f"norm decays at {rate / 2:.6g} 1/s")
+        kind = "extended (37)"
+    else:
+        chk = sampled.check_sampled(lin, lmi._W_of(proj), L, lyap, float(dt), decay, margin, dense_max=dense_max)
+        statement = (f"{lyap.describe()}: V(x_(k+1)) <= exp(-{rate:.6g} * {float(dt):g}) V(x_k) along the full-order "
+                     "linearised implicit-Euler loop with u_k = u0 + L W^T x_k held over each step")
+        kind = "sampled"
+    method = chk.method + "; P > 0 by positive-pivot LDL^T of M and of the Schur complement"
+    return Certificate(kind, float(decay), float(margin), chk.ok, method,
+                       dict(chk.details, eps=lyap.eps, positive_definite=pcheck, statement=statement),
+                       None if dt is None else float(dt), lyap.as_dict())
+
+
+def open_loop_certificate(lin, proj, lyapunov=None, dt=None, family="P_c+"):
+    """The certificate of L = 0: the open loop's rate with this member (default: the member of
+    `family` with the best open-loop rate), checked like a gain's (sampled at dt if given)."""
+    if lyapunov is None:
+        lyapunov = choose_lyapunov(lin, family=family, closed_loop=False).lyapunov
+    lyap = as_lyapunov(lyapunov)
+    rate = open_loop_decay(lin, lyapunov=lyap, dt=dt)
+    m = lmi.system_matrices(lin)[3].shape[0]
+    r = proj.Wv.shape[1] + proj.Wd.shape[1]
+    cert = certify(lin, proj, np.zeros((m, r)), lyap, decay=rate * (1 - 1e-4), dt=dt)
+    cert.kind = "open loop" if dt is None else "open loop (sampled)"
+    return cert
 
 
 def _proj_parts(proj):
@@ -311,42 +357,54 @@ def _proj_parts(proj):
     return Vv, Vd, Wv, Wd
 
 
+OBJECTIVES = ("min_gain", "gain_bound", "nearest", "deepest")
+# blends (1 - b) L + b L_deep tried when an objective's gain at the set's edge is not decided by the check
+DEEPEN_BLENDS = (0.05, 0.2, 0.5, 1.0)
+
+
 def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
                       objective="min_gain", target=None, gain_bound=None, method="reduced",
-                      backoff=0.9, margin=0.05, rtol=1e-3, u0=None, backoff_from="open_loop"):
+                      backoff=None, margin=0.05, rtol=1e-3, u0=None, backoff_from="open_loop", *,
+                      dt=None, family="P_c+", dense=False):
     """Design u = u0 + L xi_r with a full-order Lyapunov certificate (eq. 26, 31, 37).
 
-    lyapunov: "extended" (Theorem 2, eq. 37, V = x^T P_eps x) or "energy" (eq. 31).
-    eps: Lyapunov parameter of eq. (32); None picks it by :func:`choose_eps` (reported in
-        ``ctrl.info["eps_choice"]``). Any eps > 0 with P_eps > 0 (checked exactly) is accepted;
-        otherwise ``lmi.InvalidEps`` (an ``LMIInfeasible``) says which eps are admissible.
-    decay: "max" or a rate lambda (the rate of V; the state norm decays at lambda / 2).
-        "max": lambda* (the largest rate any gain certifies with this P_eps, bracketed exactly,
+    lyapunov: "extended" (V = x^T P x with P of the Lyapunov family, warpsoft.control.lyapunov),
+        "energy" (eq. 31), or a given :class:`Lyapunov` member.
+    eps: with "extended", the paper's P_eps (eq. 32; any eps > 0 with P_eps > 0, checked exactly,
+        else ``InvalidEps`` names the admissible eps); eps="choose" picks it by
+        :func:`warpsoft.control.search.choose_eps`. Default (None): the member of ``family``
+        ("P_c+": c, z_m, z_k; or "P_c") with the largest rate any gain certifies, searched on the
+        modal surrogate (``ctrl.info["lyapunov_choice"]``). The paper's family caps c below 1 1/s.
+    dt: None designs and certifies the continuous closed loop; a step h [s] designs and certifies
+        the sampled loop that runs (warpsoft.control.sampled): u_k = u0 + L W^T x_k held over each
+        implicit-Euler step, V(x_{k+1}) <= e^{-lambda h} V(x_k). The simulator refuses the
+        controller at another dt.
+    decay: "max" or a rate lambda >= 0 [1/s] (the rate of V; the state norm decays at lambda / 2).
+        "max": lambda* (the largest rate any gain certifies with this P, bracketed exactly,
         ``ctrl.info["max_decay"]``) sits where Phi(lambda) turns singular and a gain found there
-        is a numerical accident, so the design backs off. With ``backoff_from="open_loop"``
-        (default) it backs off within the interval that feedback adds, (mu, lambda*], mu the
-        rate that L = 0 already certifies: lambda = mu + backoff * (lambda* - mu), so the
-        certified rate is strictly above the open loop's and the gain does something (backing
-        off from zero, ``backoff_from="zero"``, lambda = backoff * lambda*, usually lands below
-        mu, where min_gain returns L = 0). "The span" below is lambda* - mu (or lambda*).
-        The gain is designed at lambda + margin * span (default margin 0.05; backoff + margin
-        < 1) and the independent check verifies V' <= -(lambda + margin/2 * span) V
-        (``certificate.margin`` = margin/2 * span): the half-margin between design and check
-        keeps the check off the boundary of the certified set. A float lambda needs
-        lambda + margin * span < lambda*.
+        is a numerical accident, so the design backs off: with ``backoff_from="open_loop"``
+        (default) within the interval that feedback adds, (mu, lambda*], mu the rate that L = 0
+        certifies, lambda = mu + backoff * (lambda* - mu) (backoff default 0.9; 0.7 with dt: the
+        sampled condition's certified set is thinner near lambda*, and gains there are too close
+        to its edge for the independent check to decide) (from zero if mu < 0 or
+        ``backoff_from="zero"``). A float lambda below lambda* is granted, also at or below mu (with
+        L = 0 under "min_gain"). The gain is designed at lambda + margin * span (span: lambda* minus
+        the base, or the bracket's upper end minus lambda for a float) and the independent check verifies
+        V' <= -(lambda + margin/2 * span) V (``certificate.margin``).
     objective over the convex set of certified gains (a small SDP, Clarabel):
         "min_gain": the smallest ||L||_F (L = 0 whenever the open loop already certifies);
-        "gain_bound": the most robustly certified gain (deepest in the reduced LMI) with
-            ||L||_2 <= gain_bound;
+        "deepest": the gain deepest inside the certified set (-S_12 of the exact reduction: the
+            largest margin at this rate, and the most damping);
+        "gain_bound": the most robustly certified gain with ||L||_2 <= gain_bound;
         "nearest": the certified gain nearest ``target`` (m x r, e.g. :func:`lqr_gain`'s) in
             Frobenius norm. ``gain_bound`` also bounds ||L||_2 for the other objectives.
     method: "reduced" (exact small reformulation, any size) or "full" (the direct 2n x 2n LMI
-        with cvxpy/SCS or CVXOPT; small models only).
+        with cvxpy/SCS or CVXOPT; small continuous models only).
     energy: only velocity feedback, L_d = 0; decay must be "max" or 0 (certified lambda = 0);
         ``margin`` is then the fraction theta of the damping kept by the design, and the check
         verifies V' <= -2 (theta/2) v^T D v (``certificate.margin`` = theta / 2).
-
     u0: the tensions the feedback adds to (default ``lin.u0`` if the model has it, else 0).
+    dense: also cross-check the certificate densely at any size.
 
     Raises LMIInfeasible (with what is achievable) for impossible requests and
     lmi.CertificateFailed if the designed gain fails its own independent check.
@@ -362,105 +420,154 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
     u0 = np.zeros(m) if u0 is None else np.asarray(u0, float).reshape(m)
     if method not in ("reduced", "full"):
         raise ValueError(f"method must be 'reduced' or 'full', got {method!r}")
-    if objective not in ("min_gain", "gain_bound", "nearest"):
-        raise ValueError(f"unknown objective {objective!r}")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {objective!r}: use one of {OBJECTIVES}")
     if objective == "nearest" and target is None:
         raise ValueError("objective='nearest' needs target= (an m x r gain)")
     if target is not None:
         target = np.asarray(target, float)
         if target.shape != (m, rv + rd):
             raise ValueError(f"target has shape {target.shape}, expected {(m, rv + rd)}")
-    info = dict(objective=objective, method=method)
+        if not np.all(np.isfinite(target)):
+            raise ValueError("target has non-finite entries")
+    if decay != "max":
+        try:
+            decay = float(decay)
+        except (TypeError, ValueError):
+            raise ValueError(f"decay must be 'max' or a number >= 0 [1/s], got {decay!r}") from None
+        if not np.isfinite(decay) or decay < 0:
+            raise ValueError(f"decay must be 'max' or a finite rate >= 0 [1/s] (got {decay!r}): a certificate of "
+                             "decrease V' <= -decay V, not of growth")
+    if dt is not None:
+        dt = float(dt)
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a finite step > 0 [s] or None (got {dt!r})")
+        if method == "full":
+            raise ValueError("method='full' is the continuous direct LMI; the sampled design (dt=) is 'reduced' only")
+    if backoff is None:
+        backoff = 0.9 if dt is None else 0.7
+    info = dict(objective=objective, method=method, dt=dt)
 
-    if lyapunov == "energy":
-        if decay != "max" and float(decay) != 0.0:
-            raise LMIInfeasible(
-                f"the energy Lyapunov function (31) certifies no decay rate > 0 (requested "
-                f"{decay}): V' has no d-d term. Achievable: lambda = 0 with velocity feedback "
-                "(added damping), or use lyapunov='extended' (Theorem 2) for a rate.")
-        theta = float(margin)
-        if not 0.0 <= theta < 1.0:
-            raise ValueError("for the energy design margin is the damping fraction kept, in [0, 1)")
-        tv = None if target is None else target[:, :rv]
-        if target is not None:
-            info["target_L_d_dropped_norm"] = float(np.linalg.norm(target[:, rv:]))
-        if method == "reduced":
-            Lv, dinfo = lmi.energy_design(lin, Wv, theta, objective, tv, gain_bound)
+    if isinstance(lyapunov, str) and lyapunov == "energy":
+        return _design_energy(lin, proj, decay, margin, objective, target, gain_bound, method, u0, info, t0)
+    if isinstance(lyapunov, Lyapunov):
+        lyap = lyapunov
+    elif isinstance(lyapunov, str) and lyapunov == "extended":
+        if eps == "choose":
+            ch = choose_eps(lin)
+            info["eps_choice"] = dict(eps=ch.eps, open_loop_rate=ch.rate, at_bound=ch.at_bound, evaluated=ch.evaluated)
+            lyap = Lyapunov.paper(ch.eps)
+        elif eps is not None:
+            lyap = Lyapunov.paper(float(eps))
         else:
-            Lv, dinfo = lmi.full_energy_design(lin, Wv, min(theta + 0.01 * max(theta, 0.01), 0.999),
-                                               objective, tv, gain_bound)
-        L = np.hstack([Lv, np.zeros((m, rd))])
-        info["design"] = dinfo
-        cert = certify(lin, proj, L, "energy", 0.0, 0.0, theta / 2)
-        info["open_loop_decay"] = 0.0
-        info["time_s"] = time.perf_counter() - t0
-        if not cert.verified:
-            raise lmi.CertificateFailed(f"the energy design failed its own check: {cert.details}")
-        return _attach(Controller(L, Vv, Vd, Wv, Wd, u0, 0.0, 0.0, cert, "energy", _jsonable(info)), lin)
-
-    if lyapunov != "extended":
-        raise ValueError(f"lyapunov must be 'extended' or 'energy', got {lyapunov!r}")
-    if eps is None:
-        ch = choose_eps(lin)
-        eps = ch.eps
-        info["eps_choice"] = dict(eps=ch.eps, open_loop_rate=ch.rate, at_bound=ch.at_bound,
-                                  evaluated=ch.evaluated)
+            ch = choose_lyapunov(lin, W, dt=dt, family=family, closed_loop=True, V=np.hstack([Vv, Vd]))
+            info["lyapunov_choice"] = ch.as_dict()
+            lyap = ch.lyapunov
     else:
-        eps = float(eps)
-    info["p_eps_check"] = lmi.check_p_eps(lin, eps)
+        raise ValueError(f"lyapunov must be 'extended', 'energy' or a Lyapunov member, got {lyapunov!r}")
+    info["lyapunov"] = lyap.as_dict()
+    info["p_check"] = lmi.check_lyapunov(lin, lyap, find_limit=True)
     if decay == "max" and not (0 < backoff and backoff + margin < 1 and margin > 0):
         raise ValueError("decay='max' needs 0 < backoff, 0 < margin and backoff + margin < 1")
+    if not 0 < margin < 1:
+        raise ValueError(f"margin must be in (0, 1), got {margin!r}")
+    if backoff_from not in ("open_loop", "zero"):
+        raise ValueError(f"backoff_from must be 'open_loop' or 'zero', got {backoff_from!r}")
 
+    # lambda*: the largest certified rate with this P, bracketed exactly
     t1 = time.perf_counter()
-    if method == "reduced":
-        md = lmi.max_decay(lin, W, eps, rtol=rtol)
+    cond = None
+    if dt is not None:
+        mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt)
+        cond = sampled.sampled_condition(lin, lyap, dt, W)
+        est = info.get("lyapunov_choice", {}).get("surrogate_rate")
+        lam_star, lam_up, hist = sampled.sampled_max_decay(lin, W, lyap, dt, mu1, estimate=est, rtol=rtol, cond=cond)
+        info["max_decay"] = dict(lower=lam_star, upper=lam_up, tests=len(hist))
+    elif method == "reduced":
+        md = lmi.max_decay(lin, W, lyap, rtol=rtol)
         lam_star, lam_up, mu1 = md.lower, md.upper, md.open_loop
-        info["max_decay"] = dict(lower=md.lower, upper=md.upper, tests=len(md.history),
-                                 pencil_eigs=md.mus.tolist())
+        info["max_decay"] = dict(lower=md.lower, upper=md.upper, tests=len(md.history), pencil_eigs=md.mus.tolist())
     else:
-        mu1 = lmi.open_loop_decay(lin, eps)
-        lam_star, _, status = lmi.full_max_decay(lin, W, eps)
+        mu1 = lmi.open_loop_decay(lin, lyap)
+        lam_star, _, status = lmi.full_max_decay(lin, W, lyap)
         lam_up = lam_star
         info["max_decay"] = dict(lower=lam_star, upper=lam_star, sdp_status=status)
+    if "lyapunov_choice" in info and lam_star <= max(mu1, 0.0) * (1 + 1e-9):
+        # the surrogate misjudged what feedback adds with this member: take the member with the best
+        # open-loop rate instead (its lambda* is at least its certified open-loop rate)
+        alt = choose_lyapunov(lin, family=family, closed_loop=False).lyapunov
+        info["lyapunov_choice"]["fallback"] = dict(rejected=lyap.as_dict(), lambda_star=lam_star)
+        lyap = alt
+        info["lyapunov"] = lyap.as_dict()
+        info["p_check"] = lmi.check_lyapunov(lin, lyap)
+        if dt is not None:
+            mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt)
+            cond = sampled.sampled_condition(lin, lyap, dt, W)
+            lam_star, lam_up, hist = sampled.sampled_max_decay(lin, W, lyap, dt, mu1, rtol=rtol, cond=cond)
+            info["max_decay"] = dict(lower=lam_star, upper=lam_up, tests=len(hist))
+        else:
+            md = lmi.max_decay(lin, W, lyap, rtol=rtol)
+            lam_star, lam_up, mu1 = md.lower, md.upper, md.open_loop
+            info["max_decay"] = dict(lower=md.lower, upper=md.upper, tests=len(md.history), pencil_eigs=md.mus.tolist())
     info["open_loop_decay"] = mu1
     info["time_max_decay_s"] = time.perf_counter() - t1
     if lam_star <= 0:
-        raise LMIInfeasible(f"no gain certifies any positive rate with eps = {eps:g} (largest "
-                            f"certified rate {lam_star:.4g}, open loop {mu1:.4g}); try another eps")
-    if backoff_from not in ("open_loop", "zero"):
-        raise ValueError(f"backoff_from must be 'open_loop' or 'zero', got {backoff_from!r}")
-    base = mu1 if (backoff_from == "open_loop" and lam_star > mu1) else 0.0
-    if base > 0 and method == "reduced" and (lam_up - lam_star) > 0.02 * (lam_star - base):
+        raise LMIInfeasible(f"no gain certifies any positive rate with {lyap.describe()} (largest certified rate "
+                            f"{lam_star:.4g}, open loop {mu1:.4g}); try another Lyapunov member or eps")
+    base = mu1 if (backoff_from == "open_loop" and lam_star > mu1 and mu1 > 0) else 0.0
+    if dt is None and method == "reduced" and (lam_up - lam_star) > 0.02 * (lam_star - base):
         # the bracket of lambda* must be narrow against the span the design works in
-        md = lmi.max_decay(lin, W, eps, rtol=0.01 * (lam_star - base) / lam_star, mus=md.mus)
+        md = lmi.max_decay(lin, W, lyap, rtol=0.01 * (lam_star - base) / lam_star, mus=md.mus)
         lam_star, lam_up = md.lower, md.upper
         info["max_decay"].update(lower=md.lower, upper=md.upper, refined=True)
-    span = lam_star - base
-    info["backoff"] = dict(base=base, span=span, backoff=backoff, margin=margin, backoff_from=backoff_from)
-    delta = margin * span
     if decay == "max":
+        span = lam_star - base
         lam_c = base + backoff * span
     else:
-        lam_c = float(decay)
+        lam_c = decay
+        span = lam_up - lam_c        # the exact test decides inside the bracket (lower, upper)
+    info["backoff"] = dict(base=base, span=span, backoff=backoff, margin=margin, backoff_from=backoff_from)
+    delta = margin * span
     lam_d = lam_c + delta
-    msg = (f"decay {lam_c:.6g} (+ margin {delta:.3g}) is not certifiable with eps = {eps:g}: "
-           f"the largest certified rate lambda* is in [{lam_star:.6g}, {lam_up:.6g}]; "
-           f"achievable: decay < {lam_star - delta:.6g} (margin {margin:g} of the span); the open "
-           f"loop alone certifies {mu1:.6g}.")
-    if lam_d >= lam_up or (method == "full" and lam_d >= lam_star):
+    msg = (f"decay {lam_c:.6g} is not certifiable with {lyap.describe()}: the largest certified rate lambda* is in "
+           f"[{lam_star:.6g}, {lam_up:.6g}]; achievable: any decay < {lam_star:.6g} (the open loop alone certifies "
+           f"{mu1:.6g}).")
+    if span <= 0 or lam_d >= lam_up or (method == "full" and lam_d >= lam_star):
         raise LMIInfeasible(msg)
     t2 = time.perf_counter()
+    if dt is not None:
+        test = cond.test(lam_d)
+    elif method == "reduced":
+        test = lmi.reduced_test(lin, W, lyap, lam_d)      # exact, also inside (lower, upper)
     if method == "reduced":
-        test = lmi.reduced_test(lin, W, eps, lam_d)      # exact, also inside (lower, upper)
         if not test.feasible:
             raise LMIInfeasible(msg + f" (exact test at {lam_d:.6g}: {test.reason})")
-        L, dinfo = lmi.reduced_gain(test, objective, target, gain_bound)
+        if objective == "deepest":
+            L, dinfo = test.from_hat(-test.S_hat[:m, m:]), dict(status="deepest point -S_12 (exact)")
+        else:
+            L, dinfo = lmi.reduced_gain(test, objective, target, gain_bound)
     else:
-        L, dinfo = lmi.full_design(lin, W, eps, lam_d, objective, target, gain_bound)
+        if objective == "deepest":
+            raise ValueError("objective='deepest' is defined by the reduced test: use method='reduced'")
+        L, dinfo = lmi.full_design(lin, W, lyap, lam_d, objective, target, gain_bound)
     info["design"] = dinfo
     info["time_design_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
-    cert = certify(lin, proj, L, "extended", eps, lam_c, delta / 2)
+    cert = certify(lin, proj, L, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
+    if not cert.verified and method == "reduced" and objective != "deepest":
+        # the objective's gain sits at the certified set's edge, where the full-order matrix's margin
+        # can be below what the check's backward-error bound resolves: move towards the set's deepest
+        # point (-S_12) until the independent check decides (the blends are recorded)
+        L_deep = test.from_hat(-test.S_hat[:m, m:])
+        for b in DEEPEN_BLENDS:
+            Lb = (1.0 - b) * L + b * L_deep
+            if gain_bound is not None and np.linalg.norm(Lb, 2) > gain_bound * (1 + 1e-9):
+                continue
+            cert = certify(lin, proj, Lb, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
+            if cert.verified:
+                L = Lb
+                info["design"]["blend_towards_deepest"] = b
+                break
     info["time_certificate_s"] = time.perf_counter() - t3
     cert.details["open_loop_decay"] = mu1
     cert.details["max_decay"] = lam_star
@@ -468,8 +575,43 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
     if not cert.verified:
         raise lmi.CertificateFailed(f"the designed gain failed its own check at lambda = "
                                     f"{lam_c:.6g} + {delta / 2:.3g}: {cert.details}")
-    return _attach(Controller(np.asarray(L, float), Vv, Vd, Wv, Wd, u0, float(lam_c), float(eps), cert,
+    return _attach(Controller(np.asarray(L, float), Vv, Vd, Wv, Wd, u0, float(lam_c), lyap.eps, cert,
                               "extended", _jsonable(info)), lin)
+
+
+def _design_energy(lin, proj, decay, margin, objective, target, gain_bound, method, u0, info, t0):
+    """The energy design (eq. 31): velocity feedback only, certified added damping."""
+    Vv, Vd, Wv, Wd = _proj_parts(proj)
+    m, rv, rd = lin.H.shape[0], Wv.shape[1], Wd.shape[1]
+    if decay != "max" and float(decay) != 0.0:
+        raise LMIInfeasible(
+            f"the energy Lyapunov function (31) certifies no decay rate > 0 (requested "
+            f"{decay}): V' has no d-d term. Achievable: lambda = 0 with velocity feedback "
+            "(added damping), or use lyapunov='extended' for a rate.")
+    if info.get("dt") is not None:
+        raise ValueError("the energy design certifies no rate, so there is no sampled version of it: use "
+                         "lyapunov='extended' with dt=")
+    if objective == "deepest":
+        raise ValueError("objective='deepest' is for the extended design")
+    theta = float(margin)
+    if not 0.0 <= theta < 1.0:
+        raise ValueError("for the energy design margin is the damping fraction kept, in [0, 1)")
+    tv = None if target is None else target[:, :rv]
+    if target is not None:
+        info["target_L_d_dropped_norm"] = float(np.linalg.norm(target[:, rv:]))
+    if method == "reduced":
+        Lv, dinfo = lmi.energy_design(lin, Wv, theta, objective, tv, gain_bound)
+    else:
+        Lv, dinfo = lmi.full_energy_design(lin, Wv, min(theta + 0.01 * max(theta, 0.01), 0.999),
+                                           objective, tv, gain_bound)
+    L = np.hstack([Lv, np.zeros((m, rd))])
+    info["design"] = dinfo
+    cert = certify(lin, proj, L, "energy", 0.0, 0.0, theta / 2)
+    info["open_loop_decay"] = 0.0
+    info["time_s"] = time.perf_counter() - t0
+    if not cert.verified:
+        raise lmi.CertificateFailed(f"the energy design failed its own check: {cert.details}")
+    return _attach(Controller(L, Vv, Vd, Wv, Wd, u0, 0.0, 0.0, cert, "energy", _jsonable(info)), lin)
 
 
 # ----------------------------------------------------------------------------------------------

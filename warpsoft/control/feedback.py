@@ -1,16 +1,22 @@
 """Reduced-order linear state feedback inside the simulation (paper eq. 26).
 
 `StateFeedback` runs u = clamp(u0 + L W^T (x - x_eq)) as per-step Warp kernels
-(kernels/feedback_law.py) on the simulation's device. With `implicit=True` (the
-default) the feedback is treated inside the backward-Euler solve: u is linear
+(kernels/feedback_law.py) on the simulation's device. By default (`implicit=False`) it is
+the causal sampled controller a real robot runs: u_k is computed from the state at the start
+of step k and held over the step (zero-order hold), the loop that
+`design_controller(..., dt=h)` certifies (warpsoft.control.sampled).
+
+With `implicit=True` (non-causal: the law at the step's own end state, which no real
+controller can apply) the feedback is treated inside the backward-Euler solve: u is linear
 in the new velocity, u(v_{n+1}) = u_k + G dv with G = L_v Wv^T + h L_d Wd^T
 (rows of saturated cables zero), and the step solves
     (A - U G) dv = rhs,   U = h H(y)^T  (rank m, nonsymmetric)
 exactly by the Woodbury identity
     dv = x0 + Y (I - G Y)^{-1} G x0,   x0 = A^{-1} rhs,  Y = A^{-1} U,
 i.e. with m extra solves of the SPD matrix A. A certified closed loop can be
-far stiffer than 1/dt; evaluated explicitly once per step it can diverge at
-dt = 0.01 s, implicitly it cannot (backward Euler is A-stable).
+far stiffer than 1/dt; sampled once per step it can diverge at dt = 0.01 s, treated
+implicitly it cannot (backward Euler is A-stable); the sampled certificate tells which
+gains are safe in the loop that runs.
 """
 from __future__ import annotations
 
@@ -31,10 +37,12 @@ class StateFeedback:
         free_dofs: (n,) indices into the 3N DOFs.
         q_eq: (3N,) equilibrium positions [m]; u0: (m,) equilibrium tensions [N].
         u_min, u_max: tension limits [N] (scalars or (m,)); default unbounded.
-        implicit: treat the feedback inside the implicit solve (Woodbury).
+        implicit: False (default): u_k from the state at the step's start, held (causal, zero-order
+            hold); True: the law at the step's end state inside the implicit solve (Woodbury;
+            non-causal).
     """
 
-    def __init__(self, simulator, L, Wv, Wd, free_dofs, q_eq, u0, *, u_min=-np.inf, u_max=np.inf, implicit=True):
+    def __init__(self, simulator, L, Wv, Wd, free_dofs, q_eq, u0, *, u_min=-np.inf, u_max=np.inf, implicit=False):
         model = simulator.model
         robot = simulator.robot
         m = robot.num_cables
@@ -95,9 +103,11 @@ class StateFeedback:
         wp.launch(k["feedback_tensions"], self.m, device=dev, inputs=[
             self.xi, self.Ld, self.u0, self.u_min, self.u_max, tensions, self.saturated, self.saturated_count])
 
-    def update_tensions(self, q_n, v_k, h, tensions):
-        """Called by the integrator before each assembly: u at the iterate (q_n + h v_k, v_k),
-        or at the start of the step (h = 0) when explicit."""
+    def update_tensions(self, q_n, v_k, h, tensions, first=True):
+        """Called by the integrator before each assembly: u at the iterate (q_n + h v_k, v_k) when
+        implicit; when sampled, once per step at its start (q_n, v_n) (``first``), then held."""
+        if not self.implicit and not first:
+            return
         self.evaluate(q_n, v_k, h if self.implicit else 0.0, tensions)
         self._tensions = tensions
         if not self.implicit:

@@ -41,9 +41,25 @@ class Factorization:
     method: str
     _solve: object = field(repr=False, default=None)
     growth: float = 1.0
+    matrix: object = field(repr=False, default=None)   # the factored A_hat - shift I (sparse)
 
     def solve(self, b):
         return self._solve(b)
+
+    def refined_solve(self, b, steps=2):
+        """(A_hat - shift I)^-1 b with `steps` of iterative refinement on the factored matrix
+        (residual b - A x, correction from the factors). Returns (x, relative correction of the
+        last step): the correction estimates the solve's remaining error."""
+        x = self._solve(b)
+        rel = 0.0
+        if self.matrix is None:
+            return x, float("nan")
+        for _ in range(steps):
+            r = b - self.matrix @ x
+            dx = self._solve(r)
+            x = x + dx
+            rel = float(np.linalg.norm(dx) / max(np.linalg.norm(x), 1e-300))
+        return x, rel
 
     @property
     def decided_pd(self):
@@ -143,6 +159,7 @@ def factor_symmetric(A, shift_rel=0.0, dense_max=1500, force_dense=False, max_er
                             "large backward error, and it is too large for the dense fallback")
         f = _ldl_dense(Ah, shift_rel)
     f.scale = s
+    f.matrix = (Ah - shift_rel * sp.identity(n, format="csc")).tocsr() if shift_rel else Ah.tocsr()
     return f
 
 
@@ -176,7 +193,7 @@ def lowrank_inertia(f, U, C, rel_tol=None):
         return f.pos, f.neg, f.zero, np.zeros(0)
     Ci = np.linalg.inv(C)
     Ci = 0.5 * (Ci + Ci.T)
-    Y = f.solve(U)
+    Y, corr = f.refined_solve(U)
     UY = U.T @ Y
     Sc = -Ci - UY
     Sc = 0.5 * (Sc + Sc.T)
@@ -185,7 +202,11 @@ def lowrank_inertia(f, U, C, rel_tol=None):
     # stable: it is the exact Schur complement of a matrix within the factorisation's error)
     if rel_tol is None:
         rel_tol = 64 * U.shape[1] * _U
-    tol = rel_tol * (np.linalg.norm(Ci, 2) + np.linalg.norm(U, 2) * np.linalg.norm(Y, 2))
+    scale = np.linalg.norm(Ci, 2) + np.linalg.norm(U, 2) * np.linalg.norm(Y, 2)
+    # rounding in forming the complement, plus the solve's remaining error estimated by the last
+    # refinement step's correction (residual-based; it bounds ||U^T (Y - A0^-1 U)|| to first order)
+    corr = 0.0 if not np.isfinite(corr) else corr
+    tol = rel_tol * scale + corr * np.linalg.norm(U, 2) * np.linalg.norm(Y, 2)
     wc = np.linalg.eigvalsh(-Ci)
     pos = f.pos + int(np.sum(w > tol)) - int(np.sum(wc > 0))
     neg = f.neg + int(np.sum(w < -tol)) - int(np.sum(wc < 0))

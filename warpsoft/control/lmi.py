@@ -21,6 +21,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from warpsoft.control.lyapunov import Lyapunov, as_lyapunov, system_matrices
 from warpsoft.errors import CertificateFailed, InvalidEps, LMIInfeasible, Undecided
 
 __all__ = [
@@ -30,23 +31,11 @@ __all__ = [
     "check_p_eps", "open_loop_decay", "pencil_eigs", "ReducedTest", "reduced_test", "max_decay",
     "MaxDecay", "reduced_gain", "solve_gain_lmi", "full_max_decay", "full_design", "full_feasible",
     "ClosedLoopCheck", "check_extended", "check_energy", "energy_design", "pd_plus_lowrank",
+    "check_lyapunov", "Lyapunov", "as_lyapunov",
 ]
 
 from warpsoft.control.inertia import (_U, Factorization, factor_symmetric, is_positive_definite,  # noqa: F401
                                        lowrank_inertia, pd_minus_feedback, pd_plus_lowrank)
-
-
-def system_matrices(lin):
-    """(M, K, D, H) as CSR (H: m x n)."""
-    M, K, D = (sp.csr_matrix(getattr(lin, k)) for k in ("M", "K", "D"))
-    H = sp.csr_matrix(lin.H)
-    n = M.shape[0]
-    for name, A in (("M", M), ("K", K), ("D", D)):
-        if A.shape != (n, n):
-            raise ValueError(f"lin.{name} has shape {A.shape}, expected ({n}, {n})")
-    if H.shape[1] != n:
-        raise ValueError(f"lin.H has shape {H.shape}, expected (m, {n})")
-    return M, K, D, H
 
 
 def _W_of(proj):
@@ -60,81 +49,84 @@ def _W_of(proj):
     return W
 
 
-def lyapunov_matrix(lin, eps):
-    """P of V = x^T P x: P_eps of eq. (32)/(37) for eps > 0; blkdiag(M, K) (eq. 24) for eps = 0."""
-    M, K, D, _ = system_matrices(lin)
-    if eps == 0:
-        return sp.block_diag([M, K], format="csr")
-    return sp.bmat([[(1 + eps) * M, eps * M], [eps * M, (1 + eps) * K + eps * D]], format="csr")
+def lyapunov_matrix(lin, p):
+    """P of V = x^T P x for a :class:`Lyapunov` (or the paper's eps: P_eps of eq. 32/37 for eps > 0,
+    blkdiag(M, K) of eq. 24 for eps = 0)."""
+    return as_lyapunov(p).P(lin)
 
 
-def sym_PA(lin, eps):
-    """P A + A^T P = blkdiag(-2((1+eps) D - eps M), -2 eps K) (eq. 34); [-2D, 0] if eps = 0."""
-    M, K, D, _ = system_matrices(lin)
-    if eps == 0:
-        return sp.block_diag([-2.0 * D, sp.csr_matrix(K.shape)], format="csr")
-    return sp.block_diag([-2.0 * ((1 + eps) * D - eps * M), -2.0 * eps * K], format="csr")
+def sym_PA(lin, p):
+    """P A + A^T P (eq. 34 for P_eps): s [[-2 (D - c M), z_k K + z_m M], [., -2 c K]]."""
+    return as_lyapunov(p).sym_PA(lin)
 
 
-def input_matrix(lin, eps):
-    """G = P B = [(1+eps) H^T; eps H^T] (dense 2n x m); [H^T; 0] for eps = 0."""
-    _, _, _, H = system_matrices(lin)
-    Ht = H.T.toarray()
-    return np.vstack([(1 + eps) * Ht, eps * Ht]) if eps else np.vstack([Ht, np.zeros_like(Ht)])
+def input_matrix(lin, p):
+    """G = P B = s [H^T; c H^T] (dense 2n x m)."""
+    return as_lyapunov(p).PB(lin)
 
 
-def phi(lin, eps, lam):
+def phi(lin, p, lam):
     """Phi(lambda) = sym(P A) + lambda P (sparse 2n x 2n)."""
-    return (sym_PA(lin, eps) + lam * lyapunov_matrix(lin, eps)).tocsc()
+    lyap = as_lyapunov(p)
+    return (lyap.sym_PA(lin) + lam * lyap.P(lin)).tocsc()
 
 
 # ----------------------------------------------------------------------------------------------
 # eps: P_eps > 0 exactly, open-loop rate
 # ----------------------------------------------------------------------------------------------
-def check_p_eps(lin, eps, find_limit=True):
-    """Check P_eps > 0 exactly (Theorem 2 needs V > 0); raise :class:`InvalidEps` otherwise.
+def check_lyapunov(lin, p, find_limit=False):
+    """Check P > 0 exactly (V must be positive definite); raise :class:`InvalidEps` otherwise.
 
-    P_eps > 0 iff (1+eps) M > 0 and its Schur complement (1+eps) K + eps D - eps^2/(1+eps) M > 0
-    (exact: the off-diagonal block is eps M, so M^-1 cancels and the complement stays sparse).
-    Both n x n tests are positive-pivot LDL^T tests with a shift above the backward-error bound
-    (:func:`is_positive_definite`). Returns a dict with the evidence.
+    P > 0 iff M > 0 and its Schur complement K_t - c^2 M > 0 (exact: the off-diagonal block is
+    c M, so M^-1 cancels and the complement stays sparse; for the paper's P_eps it is
+    ((1+eps) K + eps D - eps^2/(1+eps) M) / (1 + eps)). Both n x n tests are positive-pivot
+    LDL^T tests with a shift above the backward-error bound (:func:`is_positive_definite`).
+    The energy (c = 0) needs K > 0 too, and is checked the same way. Returns the evidence.
     """
-    if not (isinstance(eps, (int, float, np.floating)) and np.isfinite(eps)) or eps <= 0:
-        raise InvalidEps(f"eps must be a finite number > 0 (got {eps!r}); Theorem 2's V is "
-                         "x^T P_eps x with eps > 0; eps = 0 is the energy design (31)")
+    lyap = as_lyapunov(p)
     M, K, D, _ = system_matrices(lin)
     okM, fM = is_positive_definite(M)
     if not okM:
-        raise InvalidEps("M is not positive definite: no eps gives P_eps > 0")
-    Sc = (1 + eps) * K + eps * D - (eps ** 2 / (1 + eps)) * M
-    ok, f = is_positive_definite(Sc)
+        raise InvalidEps("M is not positive definite: no Lyapunov function of this family is > 0")
+    ok, f = is_positive_definite(lyap.schur(lin))
+    what = "K" if lyap.is_energy else "its Schur complement (1 + z_k) K + c D + z_m M - c^2 M"
     if not ok:
-        msg = (f"P_eps is not positive definite for eps = {eps:g}: its Schur complement "
-               f"(1+eps) K + eps D - eps^2/(1+eps) M has {f.neg + f.zero} non-positive pivot(s) "
-               "in an LDL^T factorisation, so V = x^T P_eps x is not a Lyapunov function.")
-        if find_limit:
+        msg = (f"P is not positive definite for {lyap.describe()}: {what} has {f.neg + f.zero} "
+               "non-positive pivot(s) in an LDL^T factorisation (or its backward-error bound is not "
+               "below the shift), so V = x^T P x is not a Lyapunov function.")
+        eps = lyap.eps
+        if find_limit and eps is not None and eps > 0:
             lo, hi = 0.0, float(eps)
             for _ in range(30):
                 mid = 0.5 * (lo + hi)
-                good = is_positive_definite((1 + mid) * K + mid * D - (mid ** 2 / (1 + mid)) * M,
-                                            rigorous=False)[0]
+                good = is_positive_definite(Lyapunov.paper(mid).schur(lin), rigorous=False)[0]
                 lo, hi = (mid, hi) if good else (lo, mid)
                 if hi - lo < 1e-3 * hi:
                     break
             msg += f" P_eps > 0 holds for 0 < eps <= {lo:.4g} (checked); choose eps there."
         raise InvalidEps(msg)
-    return dict(eps=float(eps), schur_shift=f.shift, schur_err=f.err, method=f.method)
+    return dict(lyapunov=lyap.as_dict(), eps=lyap.eps, schur_shift=f.shift, schur_err=f.err,
+                mass_shift=fM.shift, mass_err=fM.err, method=f.method)
 
 
-def _block_pd_solver(lin, eps):
-    """If -sym(P A) = blkdiag(2((1+eps) D - eps M), 2 eps K) is PD (all LDL^T pivots of both
-    blocks positive), return a solver for it built on those two n x n factorisations."""
+def check_p_eps(lin, eps, find_limit=True):
+    """:func:`check_lyapunov` for the paper's P_eps (eps > 0), naming the admissible eps on failure."""
+    if not (isinstance(eps, (int, float, np.floating)) and np.isfinite(eps)) or eps <= 0:
+        raise InvalidEps(f"eps must be a finite number > 0 (got {eps!r}); Theorem 2's V is "
+                         "x^T P_eps x with eps > 0; eps = 0 is the energy design (31)")
+    return check_lyapunov(lin, Lyapunov.paper(eps), find_limit=find_limit)
+
+
+def _block_pd_solver(lin, p):
+    """If -sym(P A) is block diagonal (z = 0), s blkdiag(2 (D - c M), 2 c K), and PD (all LDL^T
+    pivots of both blocks positive), return a solver for it built on those two factorisations."""
+    lyap = as_lyapunov(p)
     M, K, D, _ = system_matrices(lin)
     n = M.shape[0]
-    if eps == 0:
+    if lyap.c == 0 or lyap.z_m or lyap.z_k:
         return None
     fs = []
-    for B in (2.0 * ((1 + eps) * D - eps * M), 2.0 * eps * K):
+    for B in (2.0 * lyap.scale * (D - lyap.c * M), 2.0 * lyap.scale * lyap.c * K):
         try:
             f = factor_symmetric(B)
         except Undecided:
@@ -182,48 +174,53 @@ def pencil_eigs(lin, eps, k, dense_max=400):
     return np.sort(w)
 
 
-def open_loop_decay(lin, eps, rtol=1e-6):
-    """The largest rate lambda that L = 0 certifies with V = x^T P_eps x (eq. 34, 37).
+def open_loop_decay(lin, p, rtol=1e-6):
+    """The largest rate lambda that L = 0 certifies with V = x^T P x (eq. 34, 37 for P_eps).
 
     mu_1 = sup{lambda : sym(P A) + lambda P < 0}, the smallest generalised eigenvalue of
     (-sym(P A), P). Estimated by :func:`pencil_eigs` and then bracketed exactly:
     -Phi(mu_1 (1 - rtol)) > 0 is proved by a positive-pivot factorisation and
     -Phi(mu_1 (1 + rtol)) > 0 is refuted (bisection if the estimate is off). Returns the
     proved lower end. lambda is the rate of V; the state norm decays at lambda / 2.
-    eps = 0 (energy, eq. 31): returns 0.0 (the d-d block of V' is identically zero).
+    The energy (eq. 31, eps = 0): returns 0.0 (the d-d block of V' is identically zero).
     """
-    if eps == 0:
+    lyap = as_lyapunov(p)
+    if lyap.is_energy:
         return 0.0
-    check_p_eps(lin, eps, find_limit=False)
-    return _open_loop_bracket(lin, eps, rtol)[0]
+    check_lyapunov(lin, lyap)
+    return _open_loop_bracket(lin, lyap, rtol)[0]
 
 
-def _open_loop_bracket(lin, eps, rtol, mu_est=None):
+def _open_loop_bracket(lin, p, rtol, mu_est=None):
     if mu_est is None:
-        mu_est = float(pencil_eigs(lin, eps, 1)[0])
-    SPA, P = sym_PA(lin, eps), lyapunov_matrix(lin, eps)
+        mu_est = float(pencil_eigs(lin, p, 1)[0])
+    SPA, P = sym_PA(lin, p), lyapunov_matrix(lin, p)
+    return bracket(lambda lam: is_positive_definite(-(SPA + lam * P), rigorous=False)[0], mu_est, rtol)
 
-    def pd(lam):
-        return is_positive_definite(-(SPA + lam * P), rigorous=False)[0]
-    h = rtol * max(abs(mu_est), 1e-12)
-    lo, hi = mu_est - h, mu_est + h
-    if not pd(lo):
+
+def bracket(holds, est, rtol):
+    """(lo, hi) with holds(lo) and not holds(hi), hi - lo <= 2 rtol |est|, for a predicate that
+    holds below a threshold and fails above it, starting from the estimate `est` of the threshold
+    (expanding geometrically when the estimate is off)."""
+    h = rtol * max(abs(est), 1e-12)
+    lo, hi = est - h, est + h
+    if not holds(lo):
         hi = lo
-        step = max(abs(mu_est), 1.0)
+        step = max(abs(est), 1.0)
         lo = hi - step
-        while not pd(lo):
+        while not holds(lo):
             hi, step = lo, 2 * step
             lo = hi - step
-    elif pd(hi):
+    elif holds(hi):
         lo = hi
-        step = max(abs(mu_est), 1.0) * 1e-3
+        step = max(abs(est), 1.0) * 1e-3
         hi = lo + step
-        while pd(hi):
+        while holds(hi):
             lo, step = hi, 2 * step
             hi = lo + step
     while hi - lo > 2 * h:
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if pd(mid) else (lo, mid)
+        lo, hi = (mid, hi) if holds(mid) else (lo, mid)
     return lo, hi
 
 
@@ -280,7 +277,7 @@ def reduced_test_phi(Phi, G, F, lam=float("nan"), rel_tol=None, **kw):
         return ReducedTest(lam, False, False, False, f.pos, -1, None, None, None, m, r,
                            "Phi(lambda) is singular (a pencil eigenvalue sits at lambda)")
     Nh, sG, sF = _normalised_N(f, G, F)
-    Rh = Nh.T @ f.solve(Nh)
+    Rh = Nh.T @ f.refined_solve(Nh)[0]      # iterative refinement: R must be accurate at the set's thin edge
     Rh = 0.5 * (Rh + Rh.T)
     wR, VR = np.linalg.eigh(Rh)
     # numerical singularity only: R is legitimately ill-conditioned next to a pencil eigenvalue
@@ -311,12 +308,13 @@ def reduced_test_phi(Phi, G, F, lam=float("nan"), rel_tol=None, **kw):
                        sG, sF, m, r, reason, details)
 
 
-def reduced_test(lin, W, eps, lam, **kw):
-    """Exact test: is there L with sym(P A_cl) + lambda P < 0 (eq. 37, or 31 for eps = 0)?"""
-    if eps == 0:
+def reduced_test(lin, W, p, lam, **kw):
+    """Exact test: is there L with sym(P A_cl) + lambda P < 0 (eq. 37, or 31 for the energy)?"""
+    lyap = as_lyapunov(p)
+    if lyap.is_energy:
         raise ValueError("the reformulation does not apply to the energy design (Phi is singular); "
                          "use energy_design")
-    return reduced_test_phi(phi(lin, eps, lam), input_matrix(lin, eps), np.asarray(W, float),
+    return reduced_test_phi(phi(lin, lyap, lam), lyap.PB(lin), np.asarray(W, float),
                             lam=lam, **kw)
 
 
@@ -542,14 +540,12 @@ class ClosedLoopCheck:
     details: dict
 
 
-def _pa_independent(lin, eps):
-    """P A assembled as P[:, v] M^-1 [-D, -K] + P[:, d] [I, 0] (M^-1 cancels: P[:, v] = c M)."""
+def _pa_independent(lin, p):
+    """P A assembled as P[:, v] M^-1 [-D, -K] + P[:, d] [I, 0] (M^-1 cancels: P[:, v] = s [M; c M])."""
     M, K, D, H = system_matrices(lin)
     n = M.shape[0]
     I = sp.identity(n, format="csr")
-    Cv = sp.vstack([(1 + eps) * I, eps * I]) if eps else sp.vstack([I, sp.csr_matrix((n, n))])
-    Pd = sp.vstack([eps * M, (1 + eps) * K + eps * D]) if eps else sp.vstack(
-        [sp.csr_matrix((n, n)), K])
+    Cv, Pd = as_lyapunov(p).P_columns(lin)
     PA = Cv @ sp.hstack([-D, -K]) + Pd @ sp.hstack([I, sp.csr_matrix((n, n))])
     PB = Cv @ H.T
     return sp.csr_matrix(PA), sp.csc_matrix(PB)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["settling_time", "overshoot", "oscillations", "projection", "norms", "summary", "trajectory_summary"]
+__all__ = ["settling_time", "overshoot", "oscillations", "projection", "norms", "summary", "trajectory_summary", "decay_rate"]
 
 
 def _flat(d, name="d") -> np.ndarray:
@@ -177,3 +177,20 @@ def trajectory_summary(trajectory, x_eq, *, v_eq=None, **kwargs) -> dict:
     if v_eq is not None:
         v = v - np.asarray(v_eq, dtype=np.float64).reshape(1, -1, 3)
     return summary(trajectory.times, trajectory.positions - x_eq, v, trajectory.tensions, **kwargs)
+
+
+def decay_rate(times, V, band=(1e-8, 1e-2), min_samples=5):
+    """The measured decay rate [1/s] of a Lyapunov function along a run: minus the least-squares
+    slope of log V(t) over the samples with V / V(0) inside `band` (the linear-regime tail: past
+    the large initial motion, above the round-off floor). None when fewer than `min_samples` samples
+    lie in the band (the run did not decay that far, or decayed in a few steps)."""
+    times = np.asarray(times, dtype=np.float64).ravel()
+    V = np.asarray(V, dtype=np.float64).ravel()
+    if V.size != times.size or V.size == 0 or not V[0] > 0:
+        return None
+    r = V / V[0]
+    keep = (r >= band[0]) & (r <= band[1]) & np.isfinite(r)
+    if int(keep.sum()) < min_samples:
+        return None
+    slope = np.polyfit(times[keep], np.log(r[keep]), 1)[0]
+    return float(-slope)

@@ -254,7 +254,7 @@ class ImplicitEuler:
         its = 0
         for it in range(self.newton_iterations):
             if feedback is not None:
-                feedback.update_tensions(state_in.q, self.v_k, h, control.tensions)
+                feedback.update_tensions(state_in.q, self.v_k, h, control.tensions, first=(it == 0))
             self.assemble(state_in.q, self.v_k, self.y, control.tensions, h, first=(it == 0))
             if it == 0 and self.guess is not None:
                 self.guess.project(self.A, self.rhs, self.dv)
