@@ -59,29 +59,41 @@ OPTIONS = {
 }
 
 
+def trajectory(robot, solver, q0, u):
+    """The positions of 100 steps (101 samples) and the simulator."""
+    sim = ws.Simulator(robot, dt=0.01, linear_solver=solver, initial_positions=q0)
+    return sim.run(1.0, tensions=u).positions, sim
+
+
 @pytest.fixture(scope="module")
 def references():
-    """The direct solve's positions after 100 steps in both regimes: (robot, {regime: (q0, u, q_start, q_ref)})."""
+    """The direct solve's positions after 100 steps in both regimes: (robot, {regime: (q0, u,
+    q_start, q_ref)}), and its whole trajectories {regime: positions}."""
     robot = soft_beam()
     q_eq = robot.equilibrium().positions
     cases = {"rest": (None, [0.05], robot.mesh.nodes), "equilibrium": (q_eq, [0.3], q_eq)}
-    out = {}
+    out, trajectories = {}, {}
     for regime, (q0, u, q_start) in cases.items():
-        out[regime] = (q0, u, q_start, final_positions(robot, Direct(), q0, u).positions())
-    return robot, out
+        trajectories[regime] = trajectory(robot, Direct(), q0, u)[0]
+        out[regime] = (q0, u, q_start, trajectories[regime][-1])
+    return robot, out, trajectories
 
 
 @pytest.mark.parametrize("regime", ["rest", "equilibrium"])
 @pytest.mark.parametrize("option", list(OPTIONS))
 def test_solver_option_reproduces_the_direct_trajectory(references, option, regime):
-    """Positions after 100 steps within 1e-6 of the direct solve's (relative to the displacement)
-    at the default tolerance, released from rest under gravity and from the equilibrium."""
+    """Positions within 1e-6 of the direct solve's (relative to the largest displacement) after
+    100 steps and at every step before (the beam has nearly settled by step 100), at the default
+    tolerance, released from rest under gravity and from the equilibrium."""
     if "cholespy" in option and not _have("cholespy"):
         pytest.skip("cholespy not installed (an optional backend)")
-    robot, refs = references
+    robot, refs, trajectories = references
     q0, u, q_start, q_ref = refs[regime]
-    sim = final_positions(robot, OPTIONS[option](), q0, u)
-    dev = np.linalg.norm(sim.positions() - q_ref) / np.linalg.norm(q_ref - q_start)
+    ref = trajectories[regime]
+    positions, sim = trajectory(robot, OPTIONS[option](), q0, u)
+    scale = np.abs(ref - q_start).max()
+    assert np.abs(positions[-1] - q_ref).max() < 1e-6 * scale
+    dev = np.abs(positions - ref).max() / scale
     assert dev < 1e-6, dev
     assert sim.solver.unconverged_solves == 0
     if option.startswith("cholesky"):
@@ -99,7 +111,7 @@ def test_default_cpu_solver_is_lagged_cholesky():
 def test_refresh_policies_count_factorisations(references):
     """never: one factorisation; a threshold K: a refresh after every solve above K iterations;
     auto with a costly factorisation: few refreshes, CG between them."""
-    robot, refs = references
+    robot, refs, _ = references
     q0, u, _, _ = refs["rest"]
     never = final_positions(robot, LaggedCholesky(refresh="never"), q0, u, steps=30).solver
     assert never.factorizations == 1 and never.total_iterations > 0
@@ -113,7 +125,7 @@ def test_refresh_policies_count_factorisations(references):
 def test_a_run_after_reset_repeats_the_first(references, solver):
     """Simulator.reset makes the lagged solvers forget their factor: the second run's solves
     are the first run's."""
-    robot, refs = references
+    robot, refs, _ = references
     q0, u, _, _ = refs["rest"]
     sim = ws.Simulator(robot, dt=0.01, linear_solver=solver(), initial_positions=q0)
     first = sim.run(0.2, tensions=u)
@@ -123,7 +135,7 @@ def test_a_run_after_reset_repeats_the_first(references, solver):
 
 
 def test_rotation_cuts_the_iterations_of_a_lagged_factor(references):
-    robot, refs = references
+    robot, refs, _ = references
     q0, u, _, _ = refs["rest"]
     rotated = final_positions(robot, LaggedCholesky(refresh="never"), q0, u, steps=40).solver
     plain = final_positions(robot, LaggedCholesky(refresh="never", rotate=False, max_iterations=1000), q0, u,
@@ -171,7 +183,7 @@ def test_solve_many_solves_the_step_matrix(solver, rng):
 def test_missing_libraries_fall_back_with_one_warning(monkeypatch, caplog, references):
     """Where qdldl (or cholespy) does not import, the backend is scipy's SuperLU and the block
     Cholesky's ordering reverse Cuthill-McKee, each said once in a warning; the trajectory stays."""
-    robot, refs = references
+    robot, refs, _ = references
     q0, u, q_start, q_ref = refs["rest"]
     monkeypatch.setattr(factorizations, "_importable", lambda name: False)
     monkeypatch.setattr(factorizations, "_warned", set())
