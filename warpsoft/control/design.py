@@ -343,7 +343,8 @@ def open_loop_certificate(lin, proj, lyapunov=None, dt=None, family="P_c+"):
     rate = open_loop_decay(lin, lyapunov=lyap, dt=dt)
     m = lmi.system_matrices(lin)[3].shape[0]
     r = proj.Wv.shape[1] + proj.Wd.shape[1]
-    cert = certify(lin, proj, np.zeros((m, r)), lyap, decay=rate * (1 - 1e-4), dt=dt)
+    # 1% below the bracketed rate: at the rate itself the matrix is singular and no check decides
+    cert = certify(lin, proj, np.zeros((m, r)), lyap, decay=OPEN_LOOP_CERTIFIED_FRACTION * rate, dt=dt)
     cert.kind = "open loop" if dt is None else "open loop (sampled)"
     return cert
 
@@ -357,6 +358,7 @@ def _proj_parts(proj):
     return Vv, Vd, Wv, Wd
 
 
+OPEN_LOOP_CERTIFIED_FRACTION = 0.99
 OBJECTIVES = ("min_gain", "gain_bound", "nearest", "deepest")
 # blends (1 - b) L + b L_deep tried when an objective's gain at the set's edge is not decided by the check
 DEEPEN_BLENDS = (0.05, 0.2, 0.5, 1.0)

@@ -195,7 +195,9 @@ def _open_loop_bracket(lin, p, rtol, mu_est=None):
     if mu_est is None:
         mu_est = float(pencil_eigs(lin, p, 1)[0])
     SPA, P = sym_PA(lin, p), lyapunov_matrix(lin, p)
-    return bracket(lambda lam: is_positive_definite(-(SPA + lam * P), rigorous=False)[0], mu_est, rtol)
+    # rigorous: an all-positive-pivot factorisation of a nearly singular indefinite matrix is not
+    # evidence by itself (its growth can hide a negative eigenvalue); the bound must be below the shift
+    return bracket(lambda lam: is_positive_definite(-(SPA + lam * P), rigorous=True)[0], mu_est, rtol)
 
 
 def bracket(holds, est, rtol):

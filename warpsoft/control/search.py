@@ -284,10 +284,10 @@ def choose_lyapunov(lin, W=None, dt=None, family="P_c+", closed_loop=None, surro
 def _search(sur, closed_loop, dt, family):
     if closed_loop:
         rate = lambda ly: surrogate_max_rate(sur, ly, dt)
-        lyap, best, ev = choose(rate, family, n_grid=9, maxiter=150, restarts=1)
+        lyap, best, ev = choose(rate, family, n_grid=7, maxiter=60, restarts=0)
         objective = "largest rate any gain certifies" + ("" if dt is None else f" (sampled, dt = {dt:g} s)")
     else:
-        lyap, best, ev = choose(lambda ly: surrogate_open_loop_rate(sur, ly), family)
+        lyap, best, ev = choose(lambda ly: surrogate_open_loop_rate(sur, ly), family, maxiter=200, restarts=1)
         objective = "open-loop rate"
     return lyap, best, ev, objective
 

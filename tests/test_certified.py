@@ -1,0 +1,173 @@
+"""Certified performance (issue 23): the uncapped Lyapunov family, the sampled-loop certificate,
+and the edge cases of the design, each against an independent truth (dense eigenvalues of the
+state matrix or of the simulator's step map, built here from M, K, D, H and M^-1)."""
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _systems import make_proj, pod_like_basis, robot_and_basis, tet_beam  # noqa: E402
+
+import warpsoft as ws  # noqa: E402
+from warpsoft.control import lmi, sampled  # noqa: E402
+from warpsoft.control.design import certify, design_controller, open_loop_decay  # noqa: E402
+from warpsoft.control.lyapunov import Lyapunov  # noqa: E402
+from warpsoft.errors import LMIInfeasible, ModelError  # noqa: E402
+
+H_STEP = 0.01
+
+
+@pytest.fixture(scope="module")
+def beam():
+    """The 162-DOF test beam: E 200 kPa, Rayleigh 0.2 / 0.02, two cables near the tip."""
+    lin = tet_beam(3, 3, 7, E=200e3, alpha=0.2, beta=0.02, m=2)
+    return lin, pod_like_basis(lin, 3, 3)
+
+
+def dense_A_B(lin):
+    M, K, D, H = (a.toarray() for a in (lin.M, lin.K, lin.D, lin.H))
+    n = M.shape[0]
+    Mi = np.linalg.inv(M)
+    return (np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]]),
+            np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))]))
+
+
+def true_rate(A):
+    """2 alpha, alpha = -max Re eig A: the best rate any quadratic V can certify."""
+    return 2.0 * -np.linalg.eigvals(A).real.max()
+
+
+def dense_step(lin, L, W, h):
+    """The implicit-Euler step with u held, from its definition: (I - h A) x+ = (I + h B L W^T) x."""
+    A, B = dense_A_B(lin)
+    I = np.eye(A.shape[0])
+    return np.linalg.solve(I - h * A, I + h * B @ np.atleast_2d(L) @ W.T)
+
+
+def test_the_paper_family_is_a_member():
+    lin = tet_beam(2, 2, 5, m=2)
+    M, K, D = (a.toarray() for a in (lin.M, lin.K, lin.D))
+    eps = 0.7
+    P_eps = np.block([[(1 + eps) * M, eps * M], [eps * M, (1 + eps) * K + eps * D]])   # eq. (32)
+    np.testing.assert_allclose(Lyapunov.paper(eps).P(lin).toarray(), P_eps, rtol=1e-14)
+    assert Lyapunov.paper(eps).eps == pytest.approx(eps)
+    A, _ = dense_A_B(lin)
+    for ly in (Lyapunov.paper(eps), Lyapunov(5.0, 3.0, -0.2)):
+        P = ly.P(lin).toarray()
+        np.testing.assert_allclose(ly.sym_PA(lin).toarray(), A.T @ P + P @ A, atol=1e-8 * np.abs(P @ A).max())
+
+
+def test_open_loop_rate_reaches_the_true_rate_on_the_beam(beam):
+    """The paper's family is capped (c < 1 1/s); the default family reaches 2 alpha."""
+    lin, _ = beam
+    A, _ = dense_A_B(lin)
+    two_alpha = true_rate(A)
+    rate = open_loop_decay(lin)                     # the default family, no argument
+    assert 0.9 * two_alpha <= rate <= two_alpha * (1 + 1e-9)
+    assert open_loop_decay(lin, 1000.0) < 0.3 * two_alpha     # the paper's P_eps at eps = 1000
+
+
+@pytest.fixture(scope="module")
+def designs(beam):
+    lin, proj = beam
+    return {dt: design_controller(lin, proj, dt=dt) for dt in (None, H_STEP)}
+
+
+@pytest.mark.parametrize("dt", [None, H_STEP])
+def test_designed_closed_loop_beats_the_open_loop_and_its_certificate_is_true(beam, designs, dt):
+    lin, proj = beam
+    W = proj.W
+    ctrl = designs[dt]
+    cert = ctrl.certificate
+    assert cert.verified and cert.dt == dt
+    assert cert.rate > ctrl.info["open_loop_decay"]       # feedback certifies more than L = 0 does
+    if dt is None:
+        A, B = dense_A_B(lin)
+        truth = true_rate(A + B @ ctrl.L @ W.T)
+        assert 0.9 * truth <= cert.rate <= truth * (1 + 1e-9)
+    else:
+        rho = np.abs(np.linalg.eigvals(dense_step(lin, ctrl.L, W, dt))).max()
+        truth = -2.0 * math.log(rho) / dt
+        assert cert.rate <= truth                        # the certificate never overstates
+        # V itself decreases at the certified rate along the dense step map
+        P = Lyapunov(**cert.lyapunov).P(lin).toarray()
+        X = dense_step(lin, ctrl.L, W, dt)
+        g = sla.eigh(X.T @ P @ X, P, eigvals_only=True)[-1]
+        assert g <= math.exp(-cert.rate * dt)
+
+
+def test_sampled_certificate_false_for_an_unstable_loop_true_for_a_stable_one(beam, designs):
+    lin, proj = beam
+    W = proj.W
+    ly = Lyapunov(**designs[H_STEP].certificate.lyapunov)
+    m, r = lin.m, W.shape[1]
+    # a strong positive position feedback: the held tension pushes the beam away
+    L_bad = np.zeros((m, r))
+    L_bad[:, proj.Vv.shape[1]:] = 1e4
+    rho_bad = np.abs(np.linalg.eigvals(dense_step(lin, L_bad, W, H_STEP))).max()
+    assert rho_bad > 1.0
+    assert not certify(lin, proj, L_bad, ly, decay=0.0, dt=H_STEP).verified
+    # a mild gain keeps the sampled loop stable, and is certified at a rate below the true one
+    L_ok = 1e-3 * np.ones((m, r))
+    rho_ok = np.abs(np.linalg.eigvals(dense_step(lin, L_ok, W, H_STEP))).max()
+    assert rho_ok < 1.0
+    mu = sampled.sampled_open_loop_decay(lin, ly, H_STEP)
+    c = certify(lin, proj, L_ok, ly, decay=0.5 * mu, dt=H_STEP)
+    assert c.verified and c.details["dense_spectral_radius"] == pytest.approx(rho_ok, rel=1e-9)
+
+
+def test_the_sampled_open_loop_rate_is_log1p_of_the_continuous_one(beam):
+    lin, proj = beam
+    ly = Lyapunov(3.9, 1.4, -0.08)
+    mu = lmi.open_loop_decay(lin, ly)
+    lam = sampled.sampled_open_loop_decay(lin, ly, H_STEP)
+    assert lam == pytest.approx(math.log1p(H_STEP * mu) / H_STEP, rel=1e-12)
+    zero = np.zeros((lin.m, proj.W.shape[1]))
+    assert certify(lin, proj, zero, ly, decay=0.999 * lam, dt=H_STEP).verified
+    assert not certify(lin, proj, zero, ly, decay=1.001 * lam, dt=H_STEP).verified
+
+
+def test_a_decay_at_or_below_the_open_loop_rate_is_granted(beam):
+    lin, proj = beam
+    ly = Lyapunov(3.9, 1.4, -0.08)
+    mu = lmi.open_loop_decay(lin, ly)
+    ctrl = design_controller(lin, proj, lyapunov=ly, decay=0.99 * mu)
+    assert ctrl.certificate.verified and np.abs(ctrl.L).max() == 0.0        # min_gain: L = 0 certifies
+    assert ctrl.certificate.rate >= 0.99 * mu
+    with pytest.raises(ValueError, match="decrease"):
+        design_controller(lin, proj, lyapunov=ly, decay=-1.0)
+
+
+def test_certify_rechecks_p_and_refuses_growth(beam):
+    lin, proj = beam
+    zero = np.zeros((lin.m, proj.W.shape[1]))
+    bad = Lyapunov(50.0)                      # K + c D - c^2 M is indefinite for so large a c
+    c = certify(lin, proj, zero, bad, decay=0.0)
+    assert not c.verified and "not positive definite" in c.details["reason"]
+    assert not certify(lin, proj, zero, Lyapunov(3.9), decay=-1.0).verified
+    assert not certify(lin, proj, np.full_like(zero, np.nan), Lyapunov(3.9)).verified
+
+
+def test_simulator_refuses_a_controller_certified_for_another_dt():
+    robot, lin, Wb = robot_and_basis()
+    proj = make_proj(Wb, Wb)
+    ctrl = design_controller(lin, proj, dt=0.01)
+    assert ctrl.certificate.verified and ctrl.dt == 0.01
+    with pytest.raises(ModelError, match="dt = 0.01 s"):
+        ws.Simulator(robot, dt=0.005).run(0.01, tensions=ctrl)
+    with pytest.raises(ModelError, match="implicit"):
+        ctrl.feedback_for(ws.Simulator(robot, dt=0.01), implicit=True)
+    tr = ws.Simulator(robot, dt=0.01).run(0.05, tensions=ctrl)       # the certified loop runs
+    assert np.all(np.isfinite(tr.positions))
+
+
+def test_the_energy_design_has_no_sampled_version(beam):
+    lin, proj = beam
+    with pytest.raises(ValueError, match="sampled"):
+        design_controller(lin, proj, lyapunov="energy", dt=H_STEP)
+    with pytest.raises(LMIInfeasible):
+        sampled.sampled_condition(lin, Lyapunov.energy(), H_STEP, proj.W)
