@@ -152,10 +152,15 @@ def test_certify_rechecks_p_and_refuses_growth(beam):
     assert not certify(lin, proj, np.full_like(zero, np.nan), Lyapunov(3.9)).verified
 
 
-def test_simulator_refuses_a_controller_certified_for_another_dt():
+@pytest.fixture(scope="module")
+def small():
     robot, lin, Wb = robot_and_basis()
     proj = make_proj(Wb, Wb)
-    ctrl = design_controller(lin, proj, dt=0.01)
+    return robot, lin, proj, design_controller(lin, proj, dt=0.01)
+
+
+def test_simulator_refuses_a_controller_certified_for_another_dt(small):
+    robot, lin, proj, ctrl = small
     assert ctrl.certificate.verified and ctrl.dt == 0.01
     with pytest.raises(ModelError, match="dt = 0.01 s"):
         ws.Simulator(robot, dt=0.005).run(0.01, tensions=ctrl)
@@ -163,6 +168,36 @@ def test_simulator_refuses_a_controller_certified_for_another_dt():
         ctrl.feedback_for(ws.Simulator(robot, dt=0.01), implicit=True)
     tr = ws.Simulator(robot, dt=0.01).run(0.05, tensions=ctrl)       # the certified loop runs
     assert np.all(np.isfinite(tr.positions))
+
+
+def test_a_controller_for_another_robot_is_refused_unless_told(small):
+    robot, lin, proj, ctrl = small
+    stiffer = ws.SoftRobot(robot.mesh, ws.Material(2e6, 0.35, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
+                           gravity=(0.0, -9.81, 0.0))
+    stiffer.fix_nodes(robot.fixed_nodes)
+    for c in robot.cables:
+        stiffer.add_cable(c.rest, pull_point=c.pull_point, name=c.name)
+    sim = ws.Simulator(stiffer, dt=0.01)
+    with pytest.raises(ModelError, match="another robot"):
+        sim.run(0.02, tensions=ctrl)
+    tr = sim.run(0.02, tensions=ctrl.feedback_for(sim, allow_mismatch=True))   # a deliberate robustness run
+    assert np.all(np.isfinite(tr.positions))
+
+
+def test_a_loaded_controller_is_rechecked_or_marked_unchecked(small, tmp_path):
+    robot, lin, proj, ctrl = small
+    path = tmp_path / "ctrl.npz"
+    ctrl.save(path)
+    assert not ws.Controller.load(path).certificate.verified                  # a file is not a proof
+    assert ws.Controller.load(path, lin).certificate.verified                 # re-checked on the model
+    z = dict(np.load(path, allow_pickle=False))
+    z["L"] = 1e6 * z["L"] + 1e3                                              # an edited gain
+    np.savez(path, **z)
+    assert not ws.Controller.load(path, lin).certificate.verified
+    z["L"] = np.full_like(z["L"], np.nan)
+    np.savez(path, **z)
+    with pytest.raises(ws.FileFormatError, match="non-finite"):
+        ws.Controller.load(path, lin)
 
 
 def test_the_energy_design_has_no_sampled_version(beam):

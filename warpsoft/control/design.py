@@ -136,20 +136,32 @@ class Controller:
     def dt(self):
         return self.certificate.dt
 
-    def feedback_for(self, simulator, implicit=False, u_min=-np.inf, u_max=np.inf, allow_other_dt=False):
+    def feedback_for(self, simulator, implicit=False, u_min=-np.inf, u_max=np.inf, allow_other_dt=False,
+                     allow_mismatch=False):
         """The per-step device feedback of this controller in `simulator` (so that
         ``simulator.run(T, tensions=ctrl)`` runs the closed loop); see warpsoft.control.feedback.
 
         Causal by default: u_k from the state at the start of the step, held over it (the loop the
         sampled certificate covers). ``implicit=True`` applies the law at the step's own end state
         (non-causal: no real controller can). A controller certified for one dt is refused in a
-        simulator at another (``ModelError``) unless ``allow_other_dt=True`` (then a warning)."""
+        simulator at another (``ModelError``) unless ``allow_other_dt=True`` (then a warning); one
+        designed for another robot (its fingerprint: mesh, material, damping, gravity, masses, fixed
+        nodes, cables) is refused unless ``allow_mismatch=True`` (a deliberate robustness run; a
+        warning says the certificate does not apply)."""
         from warpsoft.control.feedback import StateFeedback
 
         if self.free_dofs is None or self.q_eq is None:
             raise ValueError("this controller does not know its linear model's free_dofs and q0 (it was designed "
                              "from a model without them); build ws.StateFeedback(sim, L, Wv, Wd, free_dofs, q0, u0)")
         check_sampling(self, simulator.dt, implicit, allow_other_dt)
+        fp = self.info.get("robot_fingerprint")
+        if fp is not None and fp != simulator.robot.fingerprint():
+            msg = ("this controller was designed for another robot (its design model's fingerprint differs: mesh, "
+                   "material, damping, gravity, masses, fixed nodes or cables changed)")
+            if not allow_mismatch:
+                raise ModelError(msg + "; its certificate does not apply here. Pass allow_mismatch=True for a deliberate "
+                                       "robustness run")
+            log.warning("%s: the run is NOT covered by the certificate", msg)
         return StateFeedback(simulator, self.L, self.Wv, self.Wd, self.free_dofs, self.q_eq, self.u0,
                              u_min=u_min, u_max=u_max, implicit=implicit)
 
@@ -204,18 +216,40 @@ class Controller:
                                                 lyapunov=self.lyapunov, info=self.info))))
 
     @classmethod
-    def load(cls, path):
+    def load(cls, path, lin=None):
+        """A saved controller. With `lin` (the linear model it is to be trusted on) the certificate
+        is re-checked on it by :func:`certify`; without, it is marked unchecked (``verified`` False,
+        ``details["unchecked"]`` says why): a file is not a proof. Non-finite gains or bases are a
+        ``FileFormatError``."""
+        from warpsoft.errors import FileFormatError
+
         z = np.load(path, allow_pickle=False)
         meta = json.loads(str(z["meta"]))
         c = dict(meta["certificate"])
         c["lam"] = c.pop("lambda")
         decay = float(z["decay"])
-        return cls(L=z["L"], Vv=z["Vv"], Vd=z["Vd"], Wv=z["Wv"], Wd=z["Wd"], u0=z["u0"],
+        for k in ("L", "Wv", "Wd", "Vv", "Vd", "u0"):
+            if not np.all(np.isfinite(z[k])):
+                raise FileFormatError(f"{path}: the controller's {k} has non-finite entries; the file is damaged")
+        ctrl = cls(L=z["L"], Vv=z["Vv"], Vd=z["Vd"], Wv=z["Wv"], Wd=z["Wd"], u0=z["u0"],
                    decay=None if math.isnan(decay) else decay,
                    eps=None if math.isnan(float(z["eps"])) else float(z["eps"]),
                    certificate=Certificate(**c), lyapunov=meta["lyapunov"], info=meta["info"],
                    free_dofs=z["free_dofs"] if "free_dofs" in z.files and z["free_dofs"].size else None,
                    q_eq=z["q_eq"] if "q_eq" in z.files and z["q_eq"].size else None)
+        cert = ctrl.certificate
+        if cert.kind in ("none",):
+            return ctrl
+        if lin is None:
+            cert.verified = False
+            cert.details["unchecked"] = "loaded from a file: pass Controller.load(path, lin) to re-check it on a model"
+            return ctrl
+        ly = Lyapunov(**cert.lyapunov) if cert.lyapunov else ("energy" if cert.kind.startswith("energy") else None)
+        if ly is None:
+            raise FileFormatError(f"{path}: the certificate does not name its Lyapunov function; it cannot be re-checked")
+        ctrl.certificate = certify(lin, ctrl, ctrl.L, ly, decay=cert.lam, margin=cert.margin, dt=cert.dt)
+        ctrl.certificate.details["rechecked_on_load"] = True
+        return ctrl
 
 
 def check_sampling(ctrl, dt, implicit=False, allow_other_dt=False):
@@ -243,6 +277,9 @@ def check_sampling(ctrl, dt, implicit=False, allow_other_dt=False):
 def _attach(ctrl, lin):
     """Record the linear model's free DOFs and equilibrium (what the in-simulation feedback needs)."""
     free, q0 = getattr(lin, "free_dofs", None), getattr(lin, "q0", None)
+    fp = (getattr(lin, "info", None) or {}).get("robot_fingerprint")
+    if fp is not None:
+        ctrl.info["robot_fingerprint"] = fp
     ctrl.free_dofs = None if free is None else np.asarray(free)
     ctrl.q_eq = None if q0 is None else np.asarray(q0, float).ravel()
     return ctrl

@@ -63,5 +63,6 @@ def linearize(robot, u0=None, *, equilibrium: Equilibrium | None = None, output_
         output_nodes = default_output_nodes(robot)
     info = dict(equilibrium_iterations=equilibrium.iterations, equilibrium_residual=equilibrium.residual,
                 tangent_asymmetry=float(asym), rayleigh_mass=robot.rayleigh_mass,
-                rayleigh_stiffness=robot.rayleigh_stiffness, cable_names=[c.name for c in robot.cables])
+                rayleigh_stiffness=robot.rayleigh_stiffness, cable_names=[c.name for c in robot.cables],
+                robot_fingerprint=robot.fingerprint())
     return LinearModel(M, K, D, H, free, q0, u0, num_nodes=robot.num_nodes, output_nodes=output_nodes, info=info)

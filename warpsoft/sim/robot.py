@@ -325,6 +325,22 @@ class SoftRobot:
                            f"so it can rotate about that line ({6 - rank} rigid motion)")
                 raise ModelError(f"{where}: {what} {how}: its stiffness is singular there; {fix_hint}")
 
+    def fingerprint(self) -> str:
+        """A short hash of what the linear model depends on: rest nodes, elements, material per
+        element, Rayleigh coefficients, gravity, node masses, fixed nodes and the cables' force
+        directions at rest. A controller records its design robot's, and a simulator of a robot
+        with another fingerprint refuses it unless told (`Controller.feedback_for(allow_mismatch=True)`)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        parts = (self.mesh.nodes, self.mesh.tets, self.mu, self.lam, self.density, self.gravity, self.fixed_mask,
+                 (self.rayleigh_mass, self.rayleigh_stiffness), self.lumped_masses, self.actuation_matrix())
+        for a in parts:
+            a = np.asarray(a)
+            h.update(str(a.shape).encode())
+            h.update(np.ascontiguousarray(a, dtype=np.float64 if a.dtype.kind == "f" else np.int64).tobytes())
+        return h.hexdigest()[:16]
+
     def check_tensions(self, u, where="tensions") -> np.ndarray:
         """Validate a tension vector: (m,) finite [N]."""
         try:
