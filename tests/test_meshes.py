@@ -1,8 +1,10 @@
 """Mesh generators: beam, trunk and the trunk's cables.
 
 Truths: exact box volumes and topology; the shared SoftRobots trunk's facts
-(README: 38 900 mm^3, 709 nodes; the paper: 1557 nodes / 5157 tets) and its cable
-routing formula; the cable points of the shared scene (trunk_cables.json).
+(README: 38 900 mm^3, 709 nodes; the paper: 1557 nodes) and its cable routing
+formula; the cable points of the shared scene (trunk_cables.json); the trunk's
+profile (exact polygon areas, grooves between the cable-point pairs). Its
+dynamics against the SOFA mesh: test_trunk_dynamics.py.
 """
 
 import json
@@ -89,9 +91,25 @@ def test_trunk_softrobots_preset(trunk_sr):
 
 def test_trunk_paper_preset(trunk_paper):
     m = trunk_paper
+    # the paper's size: 1557 nodes, 9342 = 6 x 1557 states. A structured prism mesh has more
+    # tetrahedra per node (4.2) than the paper's Delaunay mesh (3.3, 5157 tets), so only the node
+    # count, which sets the model's dimension, is held to the paper's
     assert abs(m.num_nodes - 1557) <= 0.05 * 1557
-    assert abs(m.num_tets - 5157) <= 0.05 * 5157
+    assert abs(6 * m.num_nodes - 9342) <= 0.05 * 9342
+    assert m.num_tets < 4.5 * m.num_nodes
     assert m.volume == pytest.approx(TRUNK_VOLUME, rel=0.05)
+    assert np.all(m.volumes() > 0) and m.report == []
+
+
+def _polygon_area(m, z):
+    """Area of the section polygon at layer height z (its outer ring: the largest-radius nodes)."""
+    nodes = m.nodes[np.isclose(m.nodes[:, 2], z, rtol=0, atol=1e-12)]
+    r = np.hypot(nodes[:, 0], nodes[:, 1])
+    ring = nodes[np.isclose(r, r.max(), rtol=1e-9)]
+    a = np.sort(np.arctan2(ring[:, 1], ring[:, 0]))
+    n = len(a)
+    np.testing.assert_allclose(np.diff(np.r_[a, a[0] + 2 * np.pi]), 2 * np.pi / n, atol=1e-9)  # regular
+    return 0.5 * n * r.max() ** 2 * np.sin(2 * np.pi / n)
 
 
 @pytest.mark.parametrize("which", ["trunk_sr", "trunk_paper"])
@@ -99,40 +117,62 @@ def test_trunk_shape(which, request):
     m = request.getfixturevalue(which)
     lo, hi = m.bounds()
     np.testing.assert_allclose([lo[2], hi[2]], [0.0, 0.195], atol=1e-12)
+    # each section is a regular polygon with the area of the circle of the profile's radius:
+    # 13 mm at the base, 5 mm at the tip, linear in between outside the grooves
+    assert _polygon_area(m, 0.0) == pytest.approx(np.pi * 0.013**2, rel=1e-12)
+    assert _polygon_area(m, 0.195) == pytest.approx(np.pi * 0.005**2, rel=1e-12)
+    md = m.metadata
+    rims = md["groove_rims"]
+    disc_layers = [z for z in md["layers"] if not np.any((rims[:, 0] < z - 1e-12) & (z + 1e-12 < rims[:, 1]))]
+    for z in disc_layers:
+        assert _polygon_area(m, z) == pytest.approx(np.pi * (0.013 - 0.008 * z / 0.195) ** 2, rel=1e-9)
+    # the grooves: 10 necks centred between the points of each cable pair (24 + 17.485 j mm), their
+    # layers cut down to the neck radius
+    j = np.arange(10)
+    np.testing.assert_allclose(md["groove_centres"], 0.024 + 0.0175 * 195 / np.hypot(8.0, 195.0) * j, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(md["groove_neck_radii"], meshes.SOFTROBOTS_NECK_RADII, rtol=1e-12)
+    for c, rn in zip(md["groove_centres"], md["groove_neck_radii"]):
+        assert _polygon_area(m, c - 0.5 * meshes.SOFTROBOTS_NECK_LENGTH) == pytest.approx(np.pi * rn**2, rel=1e-9)
     r = np.hypot(m.nodes[:, 0], m.nodes[:, 1])
-    z = m.nodes[:, 2]
-    # outer radius: 13 mm at the base, 5 mm at the tip, never beyond the cone
-    assert r[z == 0].max() == pytest.approx(0.013, rel=1e-12)
-    assert r[np.isclose(z, 0.195)].max() == pytest.approx(0.005, rel=1e-12)
-    assert np.all(r <= 0.013 - 0.008 * z / 0.195 + 1e-12)
-    # grooves: some layers are cut down well inside the cone
-    assert np.unique(np.round(z[r > 0.8 * (0.013 - 0.008 * z / 0.195)], 9)).size < np.unique(np.round(z, 9)).size
+    assert np.all(r <= (0.013 - 0.008 * m.nodes[:, 2] / 0.195) * 1.06)  # within the (area-scaled) cone
     assert interior_faces_shared_by_two(m)
     assert euler_of_closed_surface(m) == 2  # one closed surface, no holes
+    # mirror-symmetric about x = 0 (the plane of gravity and of cables L0, L2)
+    mirrored = m.nodes * np.array([-1.0, 1.0, 1.0])
+    d = np.linalg.norm(mirrored[:, None, :] - m.nodes[None, ::7, :], axis=2).min(axis=0)
+    assert d.max() < 1e-12
 
 
 def test_trunk_smooth_matches_the_cone_volume():
-    # no grooves: the volume tends to the cone's pi L (rb^2 + rb rt + rt^2) / 3 (52 900 mm^3)
+    # no grooves: the cone's pi L (rb^2 + rb rt + rt^2) / 3 (52 900 mm^3), exactly (area-scaled polygons)
     cone = np.pi * 0.195 / 3 * (0.013**2 + 0.013 * 0.005 + 0.005**2)
-    m = meshes.trunk(resolution=(3, 10, 16), grooves=None)
-    assert m.volume == pytest.approx(cone, rel=0.01)
-    assert m.volume < cone  # inscribed polygons
+    for res in ((3, 10, 16), (1, 4, 4)):
+        m = meshes.trunk(resolution=res, grooves=None)
+        assert m.volume == pytest.approx(cone, rel=1e-9)
 
 
-def test_trunk_explicit_resolutions_and_dimensions():
+def test_trunk_explicit_resolutions_and_dimensions(trunk_sr):
     m1 = meshes.trunk(resolution=(2, 20))
     m2 = meshes.trunk(resolution=(4, 60))
     assert m2.num_nodes > 2 * m1.num_nodes
-    for m in (m1, m2):
-        assert m.volume == pytest.approx(TRUNK_VOLUME, rel=0.05)
+    for m in (m1, m2):  # the same shape: the same volume
+        assert m.volume == pytest.approx(trunk_sr.volume, rel=1e-9)
     m3 = meshes.trunk(resolution=0.004)  # a target size in metres
     assert np.median(m3.element_size()) == pytest.approx(0.004, rel=0.5)
-    # other dimensions: the volume keeps the SoftRobots ratio to the smooth cone
+    # the default grooves scale with the trunk: a trunk scaled by k is the same mesh scaled by k
+    k = 0.5
+    m4 = meshes.trunk(length=0.195 * k, radius_base=0.013 * k, radius_tip=0.005 * k)
+    np.testing.assert_allclose(m4.nodes, trunk_sr.nodes * k, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(m4.tets, trunk_sr.tets)
+    # and other proportions
     L, rb, rt = 0.1, 0.01, 0.004
-    m4 = meshes.trunk(length=L, radius_base=rb, radius_tip=rt)
-    cone = np.pi * L / 3 * (rb**2 + rb * rt + rt**2)
-    assert m4.volume == pytest.approx(cone * 38.9 / 52.889, rel=0.01)
-    assert m4.bounds()[1][2] == pytest.approx(L)
+    m5 = meshes.trunk(length=L, radius_base=rb, radius_tip=rt)
+    assert m5.bounds()[1][2] == pytest.approx(L)
+    assert m5.volume < np.pi * L / 3 * (rb**2 + rb * rt + rt**2)
+    # one element layer per groove flank and neck unless asked otherwise
+    m6 = meshes.trunk(groove_layers=2)
+    assert len(m6.metadata["layers"]) == len(trunk_sr.metadata["layers"]) + 30
+    assert m6.volume == pytest.approx(trunk_sr.volume, rel=1e-9)
 
 
 def test_trunk_bad_arguments():
@@ -140,12 +180,18 @@ def test_trunk_bad_arguments():
         meshes.trunk("octopus")
     with pytest.raises(MeshError, match="resolution"):
         meshes.trunk(resolution=(2,))
-    with pytest.raises(MeshError, match="n_radial >= 2"):
-        meshes.trunk(resolution=(1, 20))
     with pytest.raises(MeshError, match="length"):
         meshes.trunk(length=-1.0)
-    with pytest.raises(MeshError, match="core"):
-        meshes.trunk(grooves=meshes.TrunkGrooves(core=1.5))
+    with pytest.raises(MeshError, match="not inside the outer radius"):
+        meshes.trunk(grooves=meshes.TrunkGrooves(neck_radius=0.02))
+    with pytest.raises(MeshError, match="neck_length"):
+        meshes.trunk(grooves=meshes.TrunkGrooves(neck_length=0.007))
+    with pytest.raises(MeshError, match="neck_radius"):
+        meshes.trunk(grooves=meshes.TrunkGrooves(neck_radius=(0.002, 0.003)))
+    with pytest.raises(MeshError, match="overlap"):
+        meshes.trunk(grooves=meshes.TrunkGrooves(flank_slope=0.3))
+    with pytest.raises(MeshError, match="groove_layers"):
+        meshes.trunk(groove_layers=0)
 
 
 # ----------------------------------------------------------------------------- cables
@@ -215,7 +261,8 @@ def test_trunk_cables_errors(trunk_sr):
     with pytest.raises(MeshError, match="long_points"):
         meshes.trunk_cables(long_points=1)
     # grooves centred on the cable points cut them: the check names the point
-    zc = 0.5 * (0.021 + 0.027) + 0.017485 * np.arange(9)
-    cut = meshes.trunk(grooves=meshes.TrunkGrooves(centres=tuple(zc), width=0.008, core=0.5))
+    zc = 0.021 + 0.017485 * np.arange(10)
+    cut = meshes.trunk(grooves=meshes.TrunkGrooves(centres=tuple(zc), neck_radius=0.002, neck_length=0.001,
+                                                   flank_slope=2.0))
     with pytest.raises(MeshError, match="outside the mesh"):
         meshes.trunk_cables(cut)

@@ -104,13 +104,15 @@ def test_reduced_tip_response_converges_with_r(coarse):
     t = np.arange(0.0, 2.0, 0.01)
     y = lin.step_response(t, amplitude=0.1).y
     errs = []
-    for r in (1, 3, 6):
+    for r in (1, 3, 8):
         red = ws.pod(snaps, r, r, inner_product="mass", M=lin.M).reduce(lin)
         errs.append(np.linalg.norm(red.step_response(t, amplitude=0.1, method="trapezoid").y - y) / np.linalg.norm(y))
-    # POD is optimal for the snapshots, not for this response: the error falls by an order of
-    # magnitude from r = 1, not necessarily monotonically beyond (measured 0.98, 0.049, 0.057)
-    assert max(errs[1], errs[2]) < 0.1 * errs[0], errs
-    assert errs[2] < 0.1, errs
+    # POD is optimal for the snapshots, not for this response. The trunk has the SOFA mesh's
+    # lightly damped dynamics (its tip rings through several bending pairs), so the error falls by
+    # an order of magnitude from r = 1 only by r = 8: measured 1.00, 0.22, 0.068 (r = 2, 4, 6:
+    # 0.22, 0.22, 0.14); on the SOFA mesh itself 1.00, 0.51, 0.039 (r = 6: 0.13)
+    assert errs[1] < 0.5 * errs[0], errs
+    assert errs[2] < 0.1 * errs[0] and errs[2] < errs[1], errs
 
 
 def test_cli_linearize_passes_the_scenes_own_options_through(tmp_path):

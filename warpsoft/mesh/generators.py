@@ -8,50 +8,71 @@
 
 The trunk
 ---------
-Axis +z from the base (z = 0) to the tip (z = `length`), circular cross-section
-whose radius falls linearly from `radius_base` to `radius_tip` (195 mm, 13 mm,
-5 mm by default). Each axial layer carries the same polar grid: a centre node and
-`n_radial` rings, ring k holding `sectors` * k nodes (radii evenly spaced inside
-the groove core and outside it), triangulated ring by ring; successive layers
-are joined by prisms, each cut into 3 tetrahedra with the diagonals chosen by
-node index so that neighbouring prisms conform.
+Axis +z from the base (z = 0) to the tip (z = `length`), solid circular
+cross-section whose outer radius falls linearly from `radius_base` to
+`radius_tip` (195 mm, 13 mm and 5 mm by default: the SoftRobots trunk's length,
+radii and taper). Ten annular grooves cut it into discs, one groove centred
+between the two points of each cable-point pair of :func:`trunk_cables`
+(z = 24 + 17.485 j mm, j = 0..9; the SoftRobots mesh's grooves sit at 24 + 17.5 j).
+Each groove (:class:`TrunkGrooves`) is a cylindrical neck of radius
+``neck_radius`` and axial length ``neck_length`` (5.5 mm) between two steep
+conical flanks that pass ``clearance`` (0.25 mm) outside the cable routing
+points beside the groove: every routing point lies inside the material, at the
+edge of a disc, and the cables cross the grooves free (the SoftRobots mesh's
+points lie on or up to 0.9 mm outside its groove flanks).
 
-The SoftRobots mesh is grooved (38 900 mm^3 where the smooth cone has 52 900).
-This one is too, and matches that volume by its grooves (the radii stay 13 and
-5 mm): by default 9 annular grooves, one midway between each two successive
-cable-point pairs of :func:`trunk_cables` (centred at z = 32.74 + 17.485 j mm,
-j = 0..8), cut down to `core` = half the local radius, with flat walls
-z = const that are mesh layers (so the geometry is exact at every resolution).
-Every cable routing point therefore lies inside a solid disc, at least 1.6 mm
-from a groove wall, while the cables cross the grooves as on the real robot.
-The groove width is solved so that the meshed volume is exactly
-`volume_fraction` (38 900 / 52 889) of the smooth cone of the given radii, i.e.
-38 900 mm^3 for the default dimensions, whatever the resolution: 6.80 mm for
-the "softrobots" preset, 7.54 mm for "paper" (the polygonal sections differ), and
-towards 8.2 mm as the section becomes circular.
+Why this shape: the SoftRobots mesh's grooves are V-shaped and narrow to 2.5 mm
+(the first four) or 2 mm (the others) from radii of 12 to 5.5 mm, so nearly all
+of the trunk's bending and torsional compliance sits in ten short, thin necks.
+The earlier generated trunk (nine flat-walled grooves between the cable pairs,
+cut down to half the local radius, 5.8 to 3.0 mm) had first six eigenfrequencies
+34 to 73% above the SOFA mesh's. Linear
+tetrahedra at these resolutions are not converged on thin necks, neither the
+SOFA mesh's (coarse Gmsh tets, a neck of four nodes) nor these, so the neck radii
+(SOFTROBOTS_NECK_RADII, 3.0 to 2.6 mm) are calibrated: they give the generated
+presets the SOFA mesh's first six eigenfrequencies at the gravity equilibrium
+(within 4%), its static sag, and its open loop after a cable release (settling
+time within 2%, the same 9 oscillations); BENCHMARKS.md, "Generated trunk against
+the SOFA mesh". The neck length sets the ratio of torsional to bending compliance
+(a V-groove in this discretisation is two to three times softer in torsion than
+the SOFA mesh at the base, and its torsion mode falls among the first six).
 
-Presets (measured, default dimensions):
+The mesh: each axial layer carries the same polar grid, a centre node and
+`n_radial` rings, ring k holding `sectors` * k nodes, one of them on the +y axis,
+scaled to the layer's section radius and to the circle's area (so that volume,
+mass and second moments do not depend on the resolution). Layers sit at every
+kink of the profile (the grooves' rims, neck ends), so the geometry is exact at
+every resolution; each flank and each neck is `groove_layers` (1) element layer,
+the discs, base and tip are split to an axial spacing of at most length /
+`n_axial`. Successive layers are joined by prisms, each cut into 3 tetrahedra
+(conforming); the cut pattern runs through the grid's mirror and rotation images
+from layer to layer, so the mesh has no handedness and bends alike in every
+direction.
 
-==============  ===================  =====  =====  ============
-preset          resolution           nodes  tets   volume
-==============  ===================  =====  =====  ============
-"softrobots"    (2, 30), 6 sectors   709    2052   38 900 mm^3
-"paper"         (3, 32), 7 sectors   1577   5103   38 900 mm^3
-==============  ===================  =====  =====  ============
+Presets (measured, default dimensions; the SOFA SoftRobots mesh has 709 nodes,
+1972 tets and 38 900 mm^3, the paper's 1557 nodes and 5157 tets):
 
-(the shared SoftRobots mesh: 709 nodes, 1972 tets; the paper's: 1557 / 5157).
+==============  ==========================  =====  =====  ============
+preset          (n_radial, n_axial, sect.)  nodes  tets   volume
+==============  ==========================  =====  =====  ============
+"softrobots"    (2, 20, 4)                  702    2544   39 207 mm^3
+"paper"         (3, 35, 4)                  1550   6588   39 207 mm^3
+==============  ==========================  =====  =====  ============
 
-`resolution` may also be given as ``(n_radial, n_axial[, sectors])``:
-`n_radial` rings in the cross-section (>= 2 with grooves), ring k holding
-``sectors * k`` nodes (6 by default), and an axial spacing of at most
-length / `n_axial` (each interval between groove walls is split evenly, at least
-once); or as a float target element size h [m]: n_radial = round(radius_base / h),
-n_axial = round(length / h).
+Both have the SOFA mesh's linear dynamics (same material, lumped mass, base
+box). The calibration holds for 4 sectors and one element layer per flank and
+neck: `n_radial` and `n_axial` may change (the discs are nearly rigid), but more
+sectors or `groove_layers` > 1 resolve the necks better and give a softer trunk
+(torsion first).
+
+`resolution` may also be given as ``(n_radial, n_axial[, sectors])`` (4 sectors
+by default) or as a float target element size h [m]: n_radial =
+round(radius_base / h), n_axial = round(length / h).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from itertools import permutations
 
 import numpy as np
@@ -59,7 +80,8 @@ import numpy as np
 from warpsoft.errors import MeshError
 from warpsoft.mesh.tetmesh import TetMesh, signed_volumes
 
-__all__ = ["beam", "trunk", "trunk_cables", "TrunkGrooves", "TRUNK_PRESETS"]
+__all__ = ["beam", "trunk", "trunk_cables", "TrunkGrooves", "TRUNK_PRESETS", "TRUNK_SECTORS", "SOFTROBOTS_NECK_RADII",
+           "SOFTROBOTS_NECK_LENGTH", "SOFTROBOTS_FLANK_CLEARANCE"]
 
 # -------------------------------------------------------------------------- beam
 
@@ -108,36 +130,67 @@ _SOFA_LENGTH = 0.195  # the SoftRobots trunk, metres
 _SOFA_RB, _SOFA_RT = 0.013, 0.005
 _SOFA_CABLE_R0, _SOFA_CABLE_R1 = 0.010, 0.002  # cable line: radius 10 mm at z = 0 to 2 mm at z = 195 mm
 _SOFA_Z0, _SOFA_DZ, _SOFA_STEP = 0.021, 0.006, 0.0175  # first point, pair offset, step along the cable line
-#: volume of the shared SoftRobots mesh over that of the smooth cone of the same radii
-SOFTROBOTS_VOLUME_FRACTION = 38.9e-6 / (np.pi * _SOFA_LENGTH / 3 * (_SOFA_RB**2 + _SOFA_RB * _SOFA_RT + _SOFA_RT**2))
+
+#: number of grooves of the SoftRobots trunk: one per cable-point pair (z = 24 + 17.485 j mm, j = 0..9)
+SOFTROBOTS_GROOVES = 10
+#: neck radii [m] of the default trunk's grooves, base to tip, calibrated (module docstring) so that
+#: the generated presets have the SOFA SoftRobots mesh's first six eigenfrequencies at the gravity
+#: equilibrium and its open-loop release (that mesh's V-grooves narrow to 2.5 mm, the first four, and
+#: 2 mm). Scaled by the local outer radius for other trunk dimensions.
+SOFTROBOTS_NECK_RADII = (3.01e-3, 2.92e-3, 2.87e-3, 3.05e-3, 2.90e-3, 2.59e-3, 2.56e-3, 2.56e-3, 2.75e-3, 2.84e-3)
+#: axial length [m] of each groove's cylindrical neck (scaled with the trunk's length), just under the
+#: 6 mm between a pair's cable points; it sets the ratio of torsional to bending compliance (shorter:
+#: softer in torsion)
+SOFTROBOTS_NECK_LENGTH = 5.5e-3
+#: radial clearance [m] of the groove flanks over the cable routing points beside them
+SOFTROBOTS_FLANK_CLEARANCE = 0.25e-3
+#: nodes of the first ring of the section grid (4: the calibrated cross-section)
+TRUNK_SECTORS = 4
 
 #: preset name -> (n_radial, n_axial, sectors)
-TRUNK_PRESETS = {"softrobots": (2, 30, 6), "paper": (3, 32, 7)}
+TRUNK_PRESETS = {"softrobots": (2, 20, TRUNK_SECTORS), "paper": (3, 35, TRUNK_SECTORS)}
 
 
 @dataclass(frozen=True)
 class TrunkGrooves:
-    """Annular grooves of the trunk.
+    """Annular grooves of the trunk (SI units).
 
-    centres : z of the groove centres [m]; None: midway between successive
-        cable-point pairs (9 grooves, like the SoftRobots trunk's 10 between
-        its discs).
-    width : axial width [m]; None: solved so that the meshed volume is
-        `volume_fraction` times the smooth cone's.
-    core : radius of the groove bottom over the local outer radius, in (0, 1).
-    volume_fraction : target volume over the smooth cone's (38 900 / 52 889 by
-        default, the shared SoftRobots mesh's ratio); used when width is None.
+    Groove j is centred on the plane z = ``centres[j]``: a cylindrical neck of
+    radius ``neck_radius[j]`` over ``|z - centres[j]| <= neck_length[j] / 2``,
+    between two conical flanks along which the section radius rises, with slope
+    ``flank_slope[j]`` (radius gained per unit of axial length), back to the
+    outer (tapered) radius. ``neck_length = 0`` gives a V-groove.
+
+    centres : z of the groove centres [m]; None: the SoftRobots pattern, one
+        groove centred between the two points of each cable-point pair of
+        :func:`trunk_cables` (10 grooves, z = 24 + 17.485 j mm for the
+        default 195 mm trunk; scaled with the length otherwise).
+    neck_radius : radius of the groove bottom [m], one value or one per groove;
+        None: SOFTROBOTS_NECK_RADII (scaled by the local outer radius for other
+        trunk dimensions).
+    neck_length : axial length of the neck [m], one value or one per groove,
+        shorter than the pair offset (6 mm) when flank_slope is None; None:
+        SOFTROBOTS_NECK_LENGTH (scaled with the trunk's length).
+    flank_slope : radius gained per axial length along a flank (dimensionless,
+        > 0), one value or one per groove; None: each flank rises just steeply
+        enough to pass `clearance` outside the cable routing point beside it
+        at the end of the pair offset (z = centre -+ 3 mm, the lower point's
+        radius for both flanks), so every routing point lies inside the mesh,
+        at the edge of a disc, and the cable crosses the groove free.
+    clearance : [m], used when flank_slope is None; None: SOFTROBOTS_FLANK_CLEARANCE
+        (scaled with the trunk's base radius).
     """
 
     centres: tuple | None = None
-    width: float | None = None
-    core: float = 0.5
-    volume_fraction: float = field(default=float(SOFTROBOTS_VOLUME_FRACTION))
+    neck_radius: float | tuple | None = None
+    neck_length: float | tuple | None = None
+    flank_slope: float | tuple | None = None
+    clearance: float | None = None
 
 
 def _cable_layout(length, radius_base, radius_tip, n_pairs):
     """z [m] and radius [m] of the first `n_pairs` routing-point pairs, (n_pairs, 2) each,
-    the SoftRobots pattern scaled to the given trunk."""
+    the SoftRobots pattern scaled to the given trunk, and the radius of the pull point."""
     s = length / _SOFA_LENGTH
     r0 = radius_base * _SOFA_CABLE_R0 / _SOFA_RB
     r1 = radius_tip * _SOFA_CABLE_R1 / _SOFA_RT
@@ -150,25 +203,31 @@ def _cable_layout(length, radius_base, radius_tip, n_pairs):
     return z, r, r0
 
 
-def _ring_fractions(n_radial, core):
-    """Radius fractions of the rings: uniform inside the groove core, uniform outside it."""
-    if core is None:
-        return np.arange(1, n_radial + 1) / n_radial, n_radial
-    n_core = int(np.clip(np.floor(core * n_radial + 1e-9), 1, n_radial - 1))
-    inner = core * np.arange(1, n_core + 1) / n_core
-    outer = core + (1.0 - core) * np.arange(1, n_radial - n_core + 1) / (n_radial - n_core)
-    return np.concatenate([inner, outer]), n_core
+def _cable_radius_at(z, length, radius_base, radius_tip):
+    """Radius [m] of the routing points of a pair whose lower point is at height z [m]: the
+    SoftRobots pattern (both points of pair j at radius r0 - 0.7173 j mm, the lower one at
+    z = 21 + 17.485 j mm), scaled to the given trunk and read as a linear function of z."""
+    s = length / _SOFA_LENGTH
+    r0 = radius_base * _SOFA_CABLE_R0 / _SOFA_RB
+    r1 = radius_tip * _SOFA_CABLE_R1 / _SOFA_RT
+    return r0 + (r1 - r0) / length * (np.asarray(z, dtype=np.float64) - _SOFA_Z0 * s)
 
 
-def _cross_section(fractions, sectors=6):
-    """Polar grid of a unit disc, ring k holding sectors*k nodes: (n, 2) points,
-    (m, 3) triangles, (m,) ring of each triangle (1-based)."""
+def _cross_section(fractions, sectors=TRUNK_SECTORS):
+    """Polar grid of a unit disc, ring k at radius fractions[k - 1] holding sectors*k nodes: (n, 2) points,
+    (m, 3) triangles, (m,) ring of each triangle (1-based).
+
+    Every ring has a node on the +y axis (angle pi/2, where the cables L0 and
+    S0 run). Two successive rings are joined by consuming their segments in the
+    order of their mid-angles (no two coincide), so the triangulation has the
+    grid's mirror symmetries: about every sector boundary and bisector, among
+    them the y axis (x -> -x) for any number of sectors."""
     pts = [np.zeros((1, 2))]
     first = [0]
     angles = [np.zeros(1)]
     for k, rho in enumerate(fractions, start=1):
         a = 2 * np.pi * np.arange(sectors * k) / (sectors * k)
-        pts.append(rho * np.stack([np.cos(a), np.sin(a)], axis=1))
+        pts.append(rho * np.stack([np.cos(a + np.pi / 2), np.sin(a + np.pi / 2)], axis=1))
         first.append(first[-1] + len(angles[-1]))
         angles.append(a)
     tris, ring = [], []
@@ -183,8 +242,8 @@ def _cross_section(fractions, sectors=6):
         ai = np.append(angles[k - 1], 2 * np.pi)
         ao = np.append(angles[k], 2 * np.pi)
         i = j = 0
-        while i < ni or j < no:  # merge the two rings by angle
-            if j < no and (i == ni or ao[j + 1] <= ai[i + 1] + 1e-12):
+        while i < ni or j < no:  # merge the two rings' segments by mid-angle
+            if j < no and (i == ni or ao[j] + ao[j + 1] < ai[i] + ai[i + 1]):
                 tris.append((i0 + i % ni, o0 + j, o0 + (j + 1) % no))
                 j += 1
             else:
@@ -192,20 +251,6 @@ def _cross_section(fractions, sectors=6):
                 i += 1
             ring.append(k)
     return np.concatenate(pts), np.array(tris, dtype=np.int64), np.array(ring)
-
-
-def _polygon_coeff(n, rho):
-    """Area of a regular n-gon inscribed in the circle of radius rho (unit outer radius)."""
-    return 0.5 * n * np.sin(2 * np.pi / n) * rho**2
-
-
-def _int_r2(z1, z2, rb, rt, L):
-    """Integral of R(z)^2 dz over [z1, z2], R linear from rb (z = 0) to rt (z = L)."""
-    a = (rt - rb) / L
-    R1, R2 = rb + a * z1, rb + a * z2
-    if abs(a) < 1e-15:
-        return rb**2 * (z2 - z1)
-    return (R2**3 - R1**3) / (3 * a)
 
 
 def _parse_resolution(preset, resolution, length, radius_base):
@@ -217,40 +262,108 @@ def _parse_resolution(preset, resolution, length, radius_base):
         h = float(resolution)
         if not np.isfinite(h) or h <= 0:
             raise MeshError(f"trunk: a resolution given as a size must be a positive length in metres; got {resolution!r}")
-        return max(2, int(round(radius_base / h))), max(2, int(round(length / h))), 6
+        return max(1, int(round(radius_base / h))), max(2, int(round(length / h))), TRUNK_SECTORS
     r = tuple(resolution)
     if len(r) == 2:
-        r = r + (6,)
+        r = r + (TRUNK_SECTORS,)
     if len(r) != 3 or any(int(v) != v or v < 1 for v in r) or r[2] < 3:
         raise MeshError(f"trunk: resolution must be (n_radial, n_axial[, sectors >= 3]) positive integers or a size in "
                         f"metres; got {resolution!r}")
     return int(r[0]), int(r[1]), int(r[2])
 
 
+def _per_groove(value, n, name):
+    v = np.asarray(value, dtype=np.float64).reshape(-1)
+    if v.size == 1:
+        v = np.full(n, v[0])
+    if v.size != n or not np.all(np.isfinite(v)) or np.any(v <= 0):
+        raise MeshError(f"trunk: grooves.{name} must be one positive value or one per groove ({n}); got {np.asarray(value).tolist()}")
+    return v
+
+
+def _groove_geometry(g, L, rb, rt):
+    """The grooves' centres, neck radii, flank slopes, rims (lo, hi) and neck ends (n0, n1) [m], checked."""
+    if g.centres is None:
+        zc, _, _ = _cable_layout(L, rb, rt, SOFTROBOTS_GROOVES)
+        centres = zc.mean(axis=1)
+        centres = centres[centres < L]
+    else:
+        centres = np.sort(np.asarray(g.centres, dtype=np.float64).ravel())
+        if centres.size == 0 or not np.all(np.isfinite(centres)) or centres[0] <= 0 or centres[-1] >= L:
+            raise MeshError(f"trunk: groove centres must be finite and inside (0, length={L}) m; got {centres.tolist()}")
+    n = centres.size
+    outer = rb + (rt - rb) * centres / L
+    if g.neck_radius is None:
+        # the SoftRobots values, scaled by the local outer radius of this trunk
+        t = centres / L
+        neck = np.asarray(SOFTROBOTS_NECK_RADII[:n]) if n <= len(SOFTROBOTS_NECK_RADII) else np.full(n, SOFTROBOTS_NECK_RADII[-1])
+        neck = neck * outer / (_SOFA_RB + (_SOFA_RT - _SOFA_RB) * t)
+    else:
+        neck = _per_groove(g.neck_radius, n, "neck_radius")
+    if np.any(neck >= outer):
+        j = int(np.argmax(neck >= outer))
+        raise MeshError(f"trunk: groove {j}'s neck radius {neck[j]:.4g} m is not inside the outer radius {outer[j]:.4g} m there")
+    ell = SOFTROBOTS_NECK_LENGTH * L / _SOFA_LENGTH if g.neck_length is None else g.neck_length
+    ell = np.asarray(ell, dtype=np.float64).reshape(-1)
+    ell = np.full(n, ell[0]) if ell.size == 1 else ell
+    if ell.size != n or not np.all(np.isfinite(ell)) or np.any(ell < 0):
+        raise MeshError(f"trunk: grooves.neck_length must be one length >= 0 [m] or one per groove ({n}); got {g.neck_length!r}")
+    if g.flank_slope is None:
+        clearance = SOFTROBOTS_FLANK_CLEARANCE * rb / _SOFA_RB if g.clearance is None else float(g.clearance)
+        if not np.isfinite(clearance) or clearance < 0:
+            raise MeshError(f"trunk: grooves.clearance must be a length >= 0 in metres; got {g.clearance!r}")
+        half = 0.5 * _SOFA_DZ * L / _SOFA_LENGTH  # half the pair offset, along z
+        r_point = _cable_radius_at(centres - half, L, rb, rt)  # the outer (lower) point of each pair
+        if np.any(ell >= 2 * half):
+            raise MeshError(f"trunk: grooves.neck_length must be shorter than the pair offset {2 * half:.4g} m to clear the cable points")
+        slope = (r_point + clearance - neck) / (half - ell / 2)
+        if np.any(slope <= 0):
+            j = int(np.argmax(slope <= 0))
+            raise MeshError(f"trunk: groove {j}'s neck radius {neck[j]:.4g} m reaches beyond the cable points beside it; "
+                            "give a smaller neck_radius or an explicit flank_slope")
+    else:
+        slope = _per_groove(g.flank_slope, n, "flank_slope")
+    # where each flank meets the outer cone: neck + s (n0 - z) = rb + a z below, neck + s (z - n1) above
+    a = (rt - rb) / L
+    n0, n1 = centres - ell / 2, centres + ell / 2
+    lo = (neck + slope * n0 - rb) / (slope + a)
+    hi = np.minimum((rb - neck + slope * n1) / (slope - a), L)
+    if lo[0] <= 0 or np.any(hi[:-1] >= lo[1:]):
+        raise MeshError(f"trunk: the grooves overlap or reach the base (their rims span "
+                        f"{np.round(np.stack([lo, hi], 1) * 1e3, 2).tolist()} mm); use steeper flanks or fewer grooves")
+    return centres, neck, slope, lo, hi, n0, n1
+
+
 def trunk(preset: str = "softrobots", *, resolution=None, length: float = 0.195, radius_base: float = 0.013,
-          radius_tip: float = 0.005, grooves="softrobots") -> TetMesh:
+          radius_tip: float = 0.005, grooves="softrobots", groove_layers: int | None = 1) -> TetMesh:
     """A tapered, grooved trunk like the SoftRobots one (see the module docstring).
 
     Parameters
     ----------
     preset : {"softrobots", "paper"}
         "softrobots": about 700 nodes (the shared mesh has 709); "paper": about
-        1557 nodes / 5157 tetrahedra (the paper's mesh). Ignored when
-        `resolution` is given.
+        1550 nodes (the paper's mesh has 1557, i.e. 9342 states). Both have the
+        SOFA mesh's linear dynamics. Ignored when `resolution` is given.
     resolution : (n_radial, n_axial[, sectors]) or float, optional
-        Rings in the cross-section, layers along the axis (about) and nodes of
-        the first ring (6), or a target element size [m].
+        Rings in the cross-section, the largest axial spacing of the discs, base
+        and tip as length / n_axial, and nodes of the first ring (4); or a
+        target element size [m].
     length, radius_base, radius_tip : float
-        Axial length [m] (base at z = 0, tip at z = length) and outer radii [m].
+        Axial length [m] (base at z = 0, tip at z = length) and outer radii [m]
+        (default 195, 13 and 5 mm, the SoftRobots trunk's).
     grooves : "softrobots", None, or TrunkGrooves
-        The default grooves (volume 38 900 mm^3 at the default dimensions),
-        none (a smooth tapered cylinder), or explicit ones.
+        The default grooves (SoftRobots pattern, calibrated), none (a smooth
+        tapered cylinder), or explicit ones.
+    groove_layers : int or None
+        Element layers in each groove flank and neck (1: the calibrated mesh);
+        None: split like the rest, to the axial spacing.
 
     Returns
     -------
     TetMesh
         In metres; ``mesh.metadata`` holds the parameters (used by
-        :func:`trunk_cables`), including the groove centres and width.
+        :func:`trunk_cables`), including the grooves' centres, neck radii and
+        flank slopes.
     """
     for name, v in (("length", length), ("radius_base", radius_base), ("radius_tip", radius_tip)):
         if not np.isfinite(v) or v <= 0:
@@ -268,95 +381,77 @@ def trunk(preset: str = "softrobots", *, resolution=None, length: float = 0.195,
     else:
         raise MeshError(f"trunk: grooves must be 'softrobots', None or a TrunkGrooves; got {type(grooves).__name__}")
 
-    if g is not None:
-        if not 0 < g.core < 1:
-            raise MeshError(f"trunk: grooves.core (groove bottom radius / outer radius) must lie in (0, 1); got {g.core}")
-        if n_radial < 2:
-            raise MeshError("trunk: a grooved trunk needs n_radial >= 2 rings (one inside the groove core); raise the resolution or pass grooves=None")
-    fractions, n_core = _ring_fractions(n_radial, None if g is None else g.core)
-    pts2, tris, tri_ring = _cross_section(fractions, sectors)
+    a = (rt - rb) / L
+    if g is None:
+        centres = neck = slope = lo = hi = n0 = n1 = np.zeros(0)
+    else:
+        centres, neck, slope, lo, hi, n0, n1 = _groove_geometry(g, L, rb, rt)
 
-    centres = np.zeros(0)
-    width = 0.0
-    if g is not None:
-        if g.centres is None:
-            zc, _, _ = _cable_layout(L, rb, rt, 10)
-            centres = 0.5 * (zc[:-1, 1] + zc[1:, 0])
-            gap = float(np.min(zc[1:, 0] - zc[:-1, 1]))  # free length between successive pairs
-            w_cap = 0.72 * gap  # keeps every cable point >= 14% of the gap (1.6 mm) from a groove wall
-        else:
-            centres = np.sort(np.asarray(g.centres, dtype=np.float64).ravel())
-            if centres.size == 0 or not np.all(np.isfinite(centres)) or centres[0] <= 0 or centres[-1] >= L:
-                raise MeshError(f"trunk: groove centres must be finite and inside (0, length={L}) m; got {centres.tolist()}")
-            w_cap = np.inf
-        w_max = min(w_cap, 2 * centres[0], 2 * (L - centres[-1]),
-                    float(np.min(np.diff(centres))) if centres.size > 1 else np.inf)
-        a_out = _polygon_coeff(sectors * n_radial, 1.0)
-        a_core = _polygon_coeff(sectors * n_core, fractions[n_core - 1])
+    def radius(z):
+        """Section radius [m] at height z: the cone, cut by every groove."""
+        r = rb + a * z
+        for b0, b1, n, s in zip(n0, n1, neck, slope):
+            r = np.minimum(r, n + s * np.maximum(0.0, np.maximum(b0 - z, z - b1)))
+        return r
 
-        def vol(w):
-            cut = sum(_int_r2(c - w / 2, c + w / 2, rb, rt, L) for c in centres)
-            return a_out * _int_r2(0, L, rb, rt, L) - (a_out - a_core) * cut
-
-        if g.width is None:
-            target = g.volume_fraction * np.pi * _int_r2(0, L, rb, rt, L)
-            if not vol(0.0) > target > vol(w_max):
-                raise MeshError(
-                    f"trunk: cannot reach {g.volume_fraction:.3f} of the smooth volume with these grooves: the volume "
-                    f"ranges over [{vol(w_max) * 1e9:.0f}, {vol(0.0) * 1e9:.0f}] mm^3 for widths 0..{w_max * 1e3:.2f} mm, "
-                    f"target {target * 1e9:.0f} mm^3; change grooves.core, volume_fraction or centres"
-                )
-            from scipy.optimize import brentq
-            width = brentq(lambda w: vol(w) - target, 0.0, w_max, xtol=1e-14, rtol=1e-13)
-        else:
-            width = float(g.width)
-            if not 0 < width < w_max:
-                raise MeshError(f"trunk: groove width must be in (0, {w_max:.4g}) m so that grooves stay apart and inside the trunk; got {g.width!r}")
-
-    # axial layers: breakpoints at the ends and the groove walls, each interval split evenly
-    brk = np.unique(np.concatenate([[0.0, L], centres - width / 2, centres + width / 2]))
+    # axial layers: breakpoints at the ends and the grooves' rims and necks (the profile's kinks,
+    # so the geometry is exact at every resolution), each interval split evenly
+    brk = np.unique(np.concatenate([[0.0, L], lo, n0, n1, hi]))
     h = L / n_axial
+    if groove_layers is not None and (int(groove_layers) != groove_layers or groove_layers < 1):
+        raise MeshError(f"trunk: groove_layers must be a positive integer or None; got {groove_layers!r}")
+    in_groove = {(round(float(z0), 12), round(float(z1), 12)) for z0, z1 in zip(np.r_[lo, n0, n1], np.r_[n0, n1, hi])}
     zs = [np.array([0.0])]
-    for a, b in zip(brk[:-1], brk[1:]):
-        n = max(1, int(np.ceil((b - a) / h - 1e-9)))
-        zs.append(a + (b - a) * np.arange(1, n + 1) / n)
+    for z0, z1 in zip(brk[:-1], brk[1:]):
+        n = max(1, int(np.ceil((z1 - z0) / h - 1e-9)))
+        if groove_layers is not None and (round(float(z0), 12), round(float(z1), 12)) in in_groove:
+            n = int(groove_layers)
+        zs.append(z0 + (z1 - z0) * np.arange(1, n + 1) / n)
     z = np.concatenate(zs)
     z[-1] = L
-    mid = 0.5 * (z[:-1] + z[1:])
-    in_groove = np.zeros(len(mid), dtype=bool)
-    for c in centres:
-        in_groove |= np.abs(mid - c) < width / 2
 
+    pts2, tris, _ = _cross_section(np.arange(1, n_radial + 1) / n_radial, sectors)
+    # the section polygon (n_out sides) is scaled to the area of the circle of the profile's radius,
+    # so that areas, volume and mass (and, within 0.3% for n_out >= 8, second moments) do not
+    # depend on the resolution
+    n_out = sectors * n_radial
+    pts2 = pts2 / np.sqrt(n_out * np.sin(2 * np.pi / n_out) / (2 * np.pi))
     n_loc = len(pts2)
-    R = rb + (rt - rb) * z / L
+    R = radius(z)
     nodes = np.empty((len(z), n_loc, 3))
     nodes[:, :, :2] = pts2[None, :, :] * R[:, None, None]
     nodes[:, :, 2] = z[:, None]
     nodes = nodes.reshape(-1, 3)
 
-    t = np.sort(tris, axis=1)
-    a, b, c = t[:, 0], t[:, 1], t[:, 2]
-    core_tri = tri_ring <= n_core
+    # successive layers joined by prisms, each cut into 3 tetrahedra with the diagonals chosen by
+    # one order of the section's nodes (every side face is cut from its first node at the bottom to
+    # its last one at the top) so that neighbouring prisms conform. Layer by layer the order runs
+    # through the images of the node index under the grid's symmetries (rotations by 2 pi / sectors,
+    # each with and without the mirror x -> -x): successive layers are mirror images, so the mesh
+    # has no handedness (one fixed order makes the trunk bend sideways under a load in its plane of
+    # symmetry x = 0), and the rotations make its bending stiffness the same in every direction.
+    def node_map(angle, flip):
+        c, s_ = np.cos(angle), np.sin(angle)
+        q = pts2 * np.array([-1.0 if flip else 1.0, 1.0])
+        q = q @ np.array([[c, s_], [-s_, c]])
+        return np.linalg.norm(q[:, None, :] - pts2[None, :, :], axis=2).argmin(axis=1)
+
+    images = [node_map(2 * np.pi * j / sectors, flip) for j in range(sectors) for flip in (False, True)]
     blocks = []
-    for s in range(len(mid)):
-        sel = core_tri if in_groove[s] else slice(None)
-        A, B, C = a[sel] + s * n_loc, b[sel] + s * n_loc, c[sel] + s * n_loc
+    for s in range(len(z) - 1):
+        t = np.take_along_axis(tris, np.argsort(images[s % len(images)][tris], axis=1), axis=1)
+        A, B, C = t[:, 0] + s * n_loc, t[:, 1] + s * n_loc, t[:, 2] + s * n_loc
         A1, B1, C1 = A + n_loc, B + n_loc, C + n_loc
         blocks += [np.stack(q, axis=1) for q in ((A, B, C, C1), (A, B, B1, C1), (A, A1, B1, C1))]
     tets = np.concatenate(blocks).astype(np.int64)
     neg = signed_volumes(nodes, tets) < 0
     tets[neg] = tets[neg][:, [0, 1, 3, 2]]
-    # drop the outer-ring nodes of layers inside grooves (used by no tetrahedron)
-    used = np.zeros(len(nodes), dtype=bool)
-    used[tets.ravel()] = True
-    remap = np.cumsum(used) - 1
-    nodes, tets = nodes[used], remap[tets]
 
     mesh = TetMesh(nodes, tets)
     mesh.metadata.update(
         kind="trunk", length=L, radius_base=rb, radius_tip=rt, resolution=(n_radial, n_axial, sectors),
-        layers=z, groove_centres=centres, groove_width=width,
-        groove_core=None if g is None else float(fractions[n_core - 1]),
+        layers=z, groove_centres=centres, groove_neck_radii=neck, groove_neck_lengths=n1 - n0,
+        groove_flank_slopes=slope, groove_rims=np.stack([lo, hi], axis=1), groove_layers=groove_layers,
     )
     return mesh
 
@@ -423,6 +518,7 @@ def trunk_cables(mesh: TetMesh | None = None, *, length: float | None = None, ra
             raise MeshError(
                 f"trunk_cables: point {k - offs[ci]} of cable {cables[ci][0]} at {allp[k].tolist()} m lies {dist[k]:.3g} m "
                 f"outside the mesh ({int(np.sum(dist > 0))} points outside); the grooves or radii cut the cable paths: "
-                "use the default grooves or move them between the cable-point pairs"
+                "use the default grooves (centred between the points of each pair, flank_slope=None keeps the points "
+                "inside) or pass check=False to map outside points to the nearest element"
             )
     return cables
