@@ -360,8 +360,18 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
         statement = (f"{lyap.describe()}: V' <= -{rate:.6g} V along the full-order linear closed loop; the state "
                      f"norm decays at {rate / 2:.6g} 1/s")
         kind = "extended (37)"
+    elif not np.any(L):
+        # L = 0: Psi_0 < 0 is exactly the continuous condition at lambda' = (e^{lambda dt} - 1) / dt
+        # ((P - dt sym(P A))^-1 P has the eigenvalues 1 / (1 + dt mu_i)), decided on 2n states
+        lam_c = sampled.continuous_rate(rate, float(dt))
+        chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, lam_c, 0.0, dense_max=dense_max)
+        chk.method = (f"L = 0: the sampled condition at {rate:.6g} is the continuous one at (e^(lambda dt) - 1)/dt = "
+                      f"{lam_c:.6g}; " + chk.method)
     else:
-        chk = sampled.check_sampled(lin, lmi._W_of(proj), L, lyap, float(dt), decay, margin, dense_max=dense_max)
+        chk = None
+    if dt is not None:
+        chk = chk if chk is not None else sampled.check_sampled(lin, lmi._W_of(proj), L, lyap, float(dt), decay, margin,
+                                           dense_max=dense_max)
         statement = (f"{lyap.describe()}: V(x_(k+1)) <= exp(-{rate:.6g} * {float(dt):g}) V(x_k) along the full-order "
                      "linearised implicit-Euler loop with u_k = u0 + L W^T x_k held over each step")
         kind = "sampled"
@@ -380,7 +390,8 @@ def open_loop_certificate(lin, proj, lyapunov=None, dt=None, family="P_c+"):
     rate = open_loop_decay(lin, lyapunov=lyap, dt=dt)
     m = lmi.system_matrices(lin)[3].shape[0]
     r = proj.Wv.shape[1] + proj.Wd.shape[1]
-    # 1% below the bracketed rate: at the rate itself the matrix is singular and no check decides
+    # 5% below the bracketed rate: at the rate itself the matrix is singular and no check decides, and
+    # close to it the smallest eigenvalue can be below what the backward-error bound resolves
     cert = certify(lin, proj, np.zeros((m, r)), lyap, decay=OPEN_LOOP_CERTIFIED_FRACTION * rate, dt=dt)
     cert.kind = "open loop" if dt is None else "open loop (sampled)"
     return cert
@@ -395,10 +406,12 @@ def _proj_parts(proj):
     return Vv, Vd, Wv, Wd
 
 
-OPEN_LOOP_CERTIFIED_FRACTION = 0.99
+OPEN_LOOP_CERTIFIED_FRACTION = 0.95
 OBJECTIVES = ("min_gain", "gain_bound", "nearest", "deepest")
 # blends (1 - b) L + b L_deep tried when an objective's gain at the set's edge is not decided by the check
 DEEPEN_BLENDS = (0.05, 0.2, 0.5, 1.0)
+# with decay='max', the backoffs tried (below the requested one) when the check cannot decide a gain
+FALLBACK_BACKOFFS = (0.7, 0.5, 0.3)
 
 
 def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
@@ -425,7 +438,8 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
         (default) within the interval that feedback adds, (mu, lambda*], mu the rate that L = 0
         certifies, lambda = mu + backoff * (lambda* - mu) (backoff default 0.9; 0.7 with dt: the
         sampled condition's certified set is thinner near lambda*, and gains there are too close
-        to its edge for the independent check to decide) (from zero if mu < 0 or
+        to its edge for the independent check to decide); when the check cannot decide the gain
+        there, the design backs off further (0.7, 0.5, 0.3 of the span; ``info["backoff"]["used"]``) (from zero if mu < 0 or
         ``backoff_from="zero"``). A float lambda below lambda* is granted, also at or below mu (with
         L = 0 under "min_gain"). The gain is designed at lambda + margin * span (span: lambda* minus
         the base, or the bracket's upper end minus lambda for a float) and the independent check verifies
@@ -574,39 +588,33 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
     if span <= 0 or lam_d >= lam_up or (method == "full" and lam_d >= lam_star):
         raise LMIInfeasible(msg)
     t2 = time.perf_counter()
-    if dt is not None:
-        test = cond.test(lam_d)
-    elif method == "reduced":
-        test = lmi.reduced_test(lin, W, lyap, lam_d)      # exact, also inside (lower, upper)
-    if method == "reduced":
-        if not test.feasible:
-            raise LMIInfeasible(msg + f" (exact test at {lam_d:.6g}: {test.reason})")
-        if objective == "deepest":
-            L, dinfo = test.from_hat(-test.S_hat[:m, m:]), dict(status="deepest point -S_12 (exact)")
-        else:
-            L, dinfo = lmi.reduced_gain(test, objective, target, gain_bound)
-    else:
-        if objective == "deepest":
-            raise ValueError("objective='deepest' is defined by the reduced test: use method='reduced'")
-        L, dinfo = lmi.full_design(lin, W, lyap, lam_d, objective, target, gain_bound)
-    info["design"] = dinfo
-    info["time_design_s"] = time.perf_counter() - t2
-    t3 = time.perf_counter()
-    cert = certify(lin, proj, L, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
-    if not cert.verified and method == "reduced" and objective != "deepest":
-        # the objective's gain sits at the certified set's edge, where the full-order matrix's margin
-        # can be below what the check's backward-error bound resolves: move towards the set's deepest
-        # point (-S_12) until the independent check decides (the blends are recorded)
-        L_deep = test.from_hat(-test.S_hat[:m, m:])
-        for b in DEEPEN_BLENDS:
-            Lb = (1.0 - b) * L + b * L_deep
-            if gain_bound is not None and np.linalg.norm(Lb, 2) > gain_bound * (1 + 1e-9):
-                continue
-            cert = certify(lin, proj, Lb, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
-            if cert.verified:
-                L = Lb
-                info["design"]["blend_towards_deepest"] = b
-                break
+    backoffs = [backoff] + ([b for b in FALLBACK_BACKOFFS if b < backoff] if decay == "max" else [])
+    for k, bo in enumerate(backoffs):
+        if k:                                   # the check did not decide: back off further
+            lam_c = base + bo * span
+            lam_d = lam_c + delta
+            info["backoff"]["used"] = bo
+        L, dinfo, test = _gain_at(lin, W, lyap, lam_d, cond, dt, method, objective, target, gain_bound, m, msg)
+        info["design"] = dinfo
+        info["time_design_s"] = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        cert = certify(lin, proj, L, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
+        if not cert.verified and method == "reduced" and objective != "deepest":
+            # the objective's gain sits at the certified set's edge, where the full-order matrix's margin
+            # can be below what the check's backward-error bound resolves: move towards the set's deepest
+            # point (-S_12) until the independent check decides (the blends are recorded)
+            L_deep = test.from_hat(-test.S_hat[:m, m:])
+            for b in DEEPEN_BLENDS:
+                Lb = (1.0 - b) * L + b * L_deep
+                if gain_bound is not None and np.linalg.norm(Lb, 2) > gain_bound * (1 + 1e-9):
+                    continue
+                cert = certify(lin, proj, Lb, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
+                if cert.verified:
+                    L = Lb
+                    info["design"]["blend_towards_deepest"] = b
+                    break
+        if cert.verified:
+            break
     info["time_certificate_s"] = time.perf_counter() - t3
     cert.details["open_loop_decay"] = mu1
     cert.details["max_decay"] = lam_star
@@ -616,6 +624,23 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
                                     f"{lam_c:.6g} + {delta / 2:.3g}: {cert.details}")
     return _attach(Controller(np.asarray(L, float), Vv, Vd, Wv, Wd, u0, float(lam_c), lyap.eps, cert,
                               "extended", _jsonable(info)), lin)
+
+
+def _gain_at(lin, W, lyap, lam_d, cond, dt, method, objective, target, gain_bound, m, msg):
+    """The objective's gain at the design rate lam_d (exact reduced test, or the direct LMI)."""
+    test = None
+    if method == "reduced":
+        test = cond.test(lam_d) if dt is not None else lmi.reduced_test(lin, W, lyap, lam_d)
+        if not test.feasible:
+            raise LMIInfeasible(msg + f" (exact test at {lam_d:.6g}: {test.reason})")
+        if objective == "deepest":
+            return test.from_hat(-test.S_hat[:m, m:]), dict(status="deepest point -S_12 (exact)"), test
+        L, dinfo = lmi.reduced_gain(test, objective, target, gain_bound)
+        return L, dinfo, test
+    if objective == "deepest":
+        raise ValueError("objective='deepest' is defined by the reduced test: use method='reduced'")
+    L, dinfo = lmi.full_design(lin, W, lyap, lam_d, objective, target, gain_bound)
+    return L, dinfo, test
 
 
 def _design_energy(lin, proj, decay, margin, objective, target, gain_bound, method, u0, info, t0):
