@@ -384,10 +384,15 @@ def test_save_load_and_tensions(tmp_path):
     c.u0 = np.arange(lin.m, dtype=float)
     p = tmp_path / "ctrl.npz"
     c.save(p)
-    c2 = Controller.load(p)
+    raw = Controller.load(p)            # without a model: the same statement, marked unchecked
+    same = lambda a, b: all(getattr(a, k) == getattr(b, k) for k in ("kind", "lam", "margin", "dt", "lyapunov"))
+    assert same(raw.certificate, c.certificate) and not raw.certificate.verified
+    assert "unchecked" in raw.certificate.details
+    c2 = Controller.load(p, lin)        # re-checked on the model
     np.testing.assert_array_equal(c2.L, c.L)
     np.testing.assert_array_equal(c2.W, proj.W)
-    assert c2.certificate == c.certificate and c2.decay == c.decay and c2.eps == c.eps
+    assert same(c2.certificate, c.certificate) and c2.certificate.verified == c.certificate.verified
+    assert c2.decay == c.decay and c2.eps == c.eps
     rng = np.random.default_rng(5)
     v, d = rng.standard_normal(lin.n), rng.standard_normal(lin.n)
     u = c2.tensions(v, d)

@@ -129,7 +129,7 @@ class StateFeedback:
         G = self.Gv + h * self.Gd
         G[sat] = 0.0
         rhs = solver.rhs.numpy().ravel().astype(np.float64)
-        xs, its = solver.solve_many([rhs] + list(U.T))  # the lagged LU: one fresh factorisation for all
+        xs, its = solver.solve_many([rhs] + list(U.T))  # a lagged solver: one refresh serves all m + 1
         x0 = xs[0]
         Y = np.column_stack(xs[1:]) if self.m else np.zeros((x0.size, 0))
         cap = np.eye(self.m) - G @ Y

@@ -6,8 +6,8 @@ the robots' own, offset: the FEM assembly then gives a block-diagonal step
 matrix, and one launch sequence per step advances all of them. The robots do
 not couple through the solver either: the direct CPU solve is exact per
 block, and the iterative solves keep per-robot CG scalars (`batch_offsets`
-of warp.optim.linear on every device; one CG per block for the lagged-LU CPU
-solver), so robot k of a batch follows the trajectory it follows alone.
+of warp.optim.linear on every device; one CG per block for the lagged CPU
+solvers), so robot k of a batch follows the trajectory it follows alone.
 
 Per-robot initial states go in `Simulator(initial_positions=layout.join(...))`,
 per-robot tensions are the concatenation of the robots' tensions, and

@@ -29,8 +29,8 @@ class Simulator:
             default they are allowed (the paper's idealisation) and counted.
         initial_positions, initial_velocities: (N, 3) [m], [m/s]; default rest, 0.
         linear_solver: the implicit step's linear solver: an object of warpsoft.solvers
-            (LaggedLU(), Direct(), ScipyCG(), FusedCG(...), WarpCG(...)) or its name ("auto",
-            default: LaggedLU on the cpu device, FusedCG on CUDA); docs/solvers.md.
+            (LaggedCholesky(), Cholesky(), LaggedLU(), Direct(), ScipyCG(), FusedCG(...), WarpCG(...)) or
+            its name ("auto", default: LaggedCholesky on the cpu device, FusedCG on CUDA); docs/solvers.md.
         newton_iterations, max_speed, assembly: of `ImplicitEuler` (1 linearised solve per step
             as SOFA; a node faster than max_speed [m/s] means the step ran away; the experimental
             assembly object).
