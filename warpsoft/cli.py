@@ -132,7 +132,7 @@ def cmd_design(args, rest):
     lin = LinearModel.load(args.model)
     proj = Projection.load(args.projection)
     decay = args.decay if args.decay == "max" else float(args.decay)
-    ctrl = design_controller(lin, proj, lyapunov=args.lyapunov, eps=args.eps, decay=decay, u0=lin.u0)
+    ctrl = design_controller(lin, proj, lyapunov=args.lyapunov, eps=args.eps, decay=decay, u0=lin.u0, dt=args.dt)
     ctrl.save(args.output)
     c = ctrl.certificate
     print(f"{c.kind}: lambda = {c.lam:.6g}, verified = {c.verified} ({c.method}); ||L|| = {np.linalg.norm(ctrl.L):.4g}"
@@ -178,8 +178,11 @@ def main(argv=None):
     p.add_argument("projection")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--lyapunov", choices=["extended", "energy"], default="extended")
-    p.add_argument("--eps", type=float, default=None)
+    p.add_argument("--eps", type=float, default=None,
+                   help="the paper's P_eps (eq. 32) with this eps (default: the uncapped family, searched)")
     p.add_argument("--decay", default="max")
+    p.add_argument("--dt", type=float, default=None,
+                   help="certify the sampled loop at this step [s] (default: the continuous closed loop)")
     p.set_defaults(fn=cmd_design)
     p = sub.add_parser("export-usd", help="export a saved trajectory (.npz) to USD (.usda/.usdc)")
     p.add_argument("trajectory")
