@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from warpsoft.io.metrics import norms, oscillations, overshoot, projection, settling_time, summary, trajectory_summary
+from warpsoft.io.metrics import norms, oscillations, overshoot, projection, settling_time, summary, trajectory_summary, decay_rate
 from warpsoft.sim.trajectory import Trajectory
 
 ZETA, W = 0.1, 2 * np.pi  # damping ratio, natural frequency [rad/s]
@@ -183,3 +183,12 @@ def test_bad_inputs():
         overshoot(bad)
     with pytest.raises(ValueError):
         summary(t, np.zeros((0, 3)))
+
+
+def test_decay_rate_fits_the_tail_of_an_exponential():
+    t = np.arange(0.0, 5.0, 0.01)
+    V = 2.0 * np.exp(-3.0 * t)
+    V[:20] *= 1.0 + 0.5 * np.sin(40 * t[:20])          # a transient above the band does not count
+    assert decay_rate(t, V) == pytest.approx(3.0, rel=1e-9)
+    assert decay_rate(t, 1.0 + 0.0 * t) is None   # never enters the band
+    assert decay_rate(t[:3], V[:3]) is None        # too few samples

@@ -360,18 +360,16 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
         statement = (f"{lyap.describe()}: V' <= -{rate:.6g} V along the full-order linear closed loop; the state "
                      f"norm decays at {rate / 2:.6g} 1/s")
         kind = "extended (37)"
-    elif not np.any(L):
-        # L = 0: Psi_0 < 0 is exactly the continuous condition at lambda' = (e^{lambda dt} - 1) / dt
-        # ((P - dt sym(P A))^-1 P has the eigenvalues 1 / (1 + dt mu_i)), decided on 2n states
-        lam_c = sampled.continuous_rate(rate, float(dt))
-        chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, lam_c, 0.0, dense_max=dense_max)
-        chk.method = (f"L = 0: the sampled condition at {rate:.6g} is the continuous one at (e^(lambda dt) - 1)/dt = "
-                      f"{lam_c:.6g}; " + chk.method)
     else:
-        chk = None
-    if dt is not None:
-        chk = chk if chk is not None else sampled.check_sampled(lin, lmi._W_of(proj), L, lyap, float(dt), decay, margin,
-                                           dense_max=dense_max)
+        if not np.any(L):
+            # L = 0: Psi_0 < 0 is exactly the continuous condition at lambda' = (e^{lambda dt} - 1) / dt
+            # ((P - dt sym(P A))^-1 P has the eigenvalues 1 / (1 + dt mu_i)), decided on 2n states
+            lam_c = sampled.continuous_rate(rate, float(dt))
+            chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, lam_c, 0.0, dense_max=dense_max)
+            chk.method = (f"L = 0: the sampled condition at {rate:.6g} is the continuous one at "
+                          f"(e^(lambda dt) - 1)/dt = {lam_c:.6g}; " + chk.method)
+        else:
+            chk = sampled.check_sampled(lin, lmi._W_of(proj), L, lyap, float(dt), decay, margin, dense_max=dense_max)
         statement = (f"{lyap.describe()}: V(x_(k+1)) <= exp(-{rate:.6g} * {float(dt):g}) V(x_k) along the full-order "
                      "linearised implicit-Euler loop with u_k = u0 + L W^T x_k held over each step")
         kind = "sampled"
@@ -529,22 +527,8 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
 
     # lambda*: the largest certified rate with this P, bracketed exactly
     t1 = time.perf_counter()
-    cond = None
-    if dt is not None:
-        mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt)
-        cond = sampled.sampled_condition(lin, lyap, dt, W)
-        est = info.get("lyapunov_choice", {}).get("surrogate_rate")
-        lam_star, lam_up, hist = sampled.sampled_max_decay(lin, W, lyap, dt, mu1, estimate=est, rtol=rtol, cond=cond)
-        info["max_decay"] = dict(lower=lam_star, upper=lam_up, tests=len(hist))
-    elif method == "reduced":
-        md = lmi.max_decay(lin, W, lyap, rtol=rtol)
-        lam_star, lam_up, mu1 = md.lower, md.upper, md.open_loop
-        info["max_decay"] = dict(lower=md.lower, upper=md.upper, tests=len(md.history), pencil_eigs=md.mus.tolist())
-    else:
-        mu1 = lmi.open_loop_decay(lin, lyap)
-        lam_star, _, status = lmi.full_max_decay(lin, W, lyap)
-        lam_up = lam_star
-        info["max_decay"] = dict(lower=lam_star, upper=lam_star, sdp_status=status)
+    est = info.get("lyapunov_choice", {}).get("surrogate_rate")
+    mu1, lam_star, lam_up, cond, md, info["max_decay"] = _largest_rate(lin, W, lyap, dt, method, rtol, est)
     if "lyapunov_choice" in info and lam_star <= max(mu1, 0.0) * (1 + 1e-9):
         # the surrogate misjudged what feedback adds with this member: take the member with the best
         # open-loop rate instead (its lambda* is at least its certified open-loop rate)
@@ -553,15 +537,7 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
         lyap = alt
         info["lyapunov"] = lyap.as_dict()
         info["p_check"] = lmi.check_lyapunov(lin, lyap)
-        if dt is not None:
-            mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt)
-            cond = sampled.sampled_condition(lin, lyap, dt, W)
-            lam_star, lam_up, hist = sampled.sampled_max_decay(lin, W, lyap, dt, mu1, rtol=rtol, cond=cond)
-            info["max_decay"] = dict(lower=lam_star, upper=lam_up, tests=len(hist))
-        else:
-            md = lmi.max_decay(lin, W, lyap, rtol=rtol)
-            lam_star, lam_up, mu1 = md.lower, md.upper, md.open_loop
-            info["max_decay"] = dict(lower=md.lower, upper=md.upper, tests=len(md.history), pencil_eigs=md.mus.tolist())
+        mu1, lam_star, lam_up, cond, md, info["max_decay"] = _largest_rate(lin, W, lyap, dt, method, rtol)
     info["open_loop_decay"] = mu1
     info["time_max_decay_s"] = time.perf_counter() - t1
     if lam_star <= 0:
@@ -624,6 +600,24 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
                                     f"{lam_c:.6g} + {delta / 2:.3g}: {cert.details}")
     return _attach(Controller(np.asarray(L, float), Vv, Vd, Wv, Wd, u0, float(lam_c), lyap.eps, cert,
                               "extended", _jsonable(info)), lin)
+
+
+def _largest_rate(lin, W, lyap, dt, method, rtol, estimate=None):
+    """lambda* with this member: (mu1, lower, upper, sampled condition or None, lmi.MaxDecay or None,
+    its record). mu1 is the open loop's certified rate; the bracket [lower, upper] of lambda* is
+    exact for method "reduced" (continuous or sampled at dt), the SDP's value for "full"."""
+    if dt is not None:
+        mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt)
+        cond = sampled.sampled_condition(lin, lyap, dt, W)
+        lo, hi, hist = sampled.sampled_max_decay(lin, W, lyap, dt, mu1, estimate=estimate, rtol=rtol, cond=cond)
+        return mu1, lo, hi, cond, None, dict(lower=lo, upper=hi, tests=len(hist))
+    if method == "reduced":
+        md = lmi.max_decay(lin, W, lyap, rtol=rtol)
+        return (md.open_loop, md.lower, md.upper, None, md,
+                dict(lower=md.lower, upper=md.upper, tests=len(md.history), pencil_eigs=md.mus.tolist()))
+    mu1 = lmi.open_loop_decay(lin, lyap)
+    lam, _, status = lmi.full_max_decay(lin, W, lyap)
+    return mu1, lam, lam, None, None, dict(lower=lam, upper=lam, sdp_status=status)
 
 
 def _gain_at(lin, W, lyap, lam_d, cond, dt, method, objective, target, gain_bound, m, msg):

@@ -33,7 +33,7 @@ import scipy.sparse as sp
 
 from warpsoft.errors import InvalidEps, ModelError
 
-__all__ = ["Lyapunov", "as_lyapunov", "system_matrices", "sampled_system", "state_matrices", "diagonal_mass"]
+__all__ = ["Lyapunov", "as_lyapunov", "system_matrices", "sampled_system"]
 
 
 def system_matrices(lin):
@@ -170,29 +170,5 @@ def sampled_system(lin, h):
     F = sp.bmat([[M, -h * K], [None, I]]).tocsr()
     G = np.vstack([h * H.T.toarray(), np.zeros((n, H.shape[0]))])
     return E, F, G
-
-
-def diagonal_mass(lin, what):
-    """The diagonal of M, refusing a non-diagonal (consistent) mass: `what` needs M^-1 sparse."""
-    M = system_matrices(lin)[0]
-    off = (M - sp.diags(M.diagonal())).tocsr()
-    off.eliminate_zeros()
-    if off.nnz:
-        raise ModelError(f"{what} needs a diagonal mass matrix (lumped or uniform masses); this model's M has "
-                         f"{off.nnz} off-diagonal entries (a consistent mass): build the robot with mass='lumped'")
-    d = M.diagonal()
-    if np.any(d <= 0):
-        raise ModelError(f"{what}: M has {int(np.sum(d <= 0))} non-positive diagonal entries")
-    return d
-
-
-def state_matrices(lin, what="the sampled-loop certificate"):
-    """A = [[-M^-1 D, -M^-1 K], [I, 0]] (sparse) and B = [M^-1 H^T; 0] (dense), for a diagonal M."""
-    M, K, D, H = system_matrices(lin)
-    Mi = sp.diags(1.0 / diagonal_mass(lin, what))
-    n = M.shape[0]
-    A = sp.bmat([[-(Mi @ D), -(Mi @ K)], [sp.identity(n), None]]).tocsr()
-    B = np.vstack([Mi @ H.T.toarray(), np.zeros((n, H.shape[0]))])
-    return A, B
 
 

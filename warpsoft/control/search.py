@@ -174,16 +174,17 @@ def choose(rate, family="P_c+", n_grid=25, c_range=(1e-3, 1e4), maxiter=400, res
     return _params(t, family), -ft, evals
 
 
-def _dense_pd(P):
-    return np.linalg.eigvalsh(P.toarray()).min() > 0
+def _open_loop(sur, lyap):
+    """(rate, P, sym(P A)) of `lyap` on the surrogate, dense; rate -inf where P is not > 0."""
+    P, SPA = lyap.P(sur.lin).toarray(), lyap.sym_PA(sur.lin).toarray()
+    if np.linalg.eigvalsh(P).min() <= 0:
+        return -np.inf, P, SPA
+    return float(sla.eigh(-SPA, P, eigvals_only=True, subset_by_index=[0, 0])[0]), P, SPA
 
 
 def surrogate_open_loop_rate(sur, lyap):
     """The open-loop rate of `lyap` on the surrogate (dense pencil; -inf where P is not > 0)."""
-    P = lyap.P(sur.lin).toarray()
-    if np.linalg.eigvalsh(P).min() <= 0:
-        return -np.inf
-    return float(sla.eigh(-lyap.sym_PA(sur.lin).toarray(), P, eigvals_only=True, subset_by_index=[0, 0])[0])
+    return _open_loop(sur, lyap)[0]
 
 
 def _dense_feasible(Phi, N, m):
@@ -208,10 +209,9 @@ def _dense_feasible(Phi, N, m):
 def surrogate_max_rate(sur, lyap, dt=None, rtol=1e-3):
     """The largest rate any gain certifies with `lyap` on the surrogate (continuous, or sampled at
     dt), by bisection of the dense exact test; -inf where P is not > 0."""
-    mu1 = surrogate_open_loop_rate(sur, lyap)
+    mu1, P, SPA = _open_loop(sur, lyap)
     if not np.isfinite(mu1):
         return -np.inf
-    P, SPA = lyap.P(sur.lin).toarray(), lyap.sym_PA(sur.lin).toarray()
     PB, F = lyap.PB(sur.lin), sur.F
     m = PB.shape[1]
     if dt is None:
