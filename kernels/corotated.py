@@ -166,7 +166,9 @@ def fem_kernels(scalar):
         mu: wp.array(dtype=scalar),
         lam: wp.array(dtype=scalar),
         polar_iterations: int,
-        k_scale: scalar,
+        scale_b: scalar,
+        scale_1: scalar,
+        beta: wp.array(dtype=scalar),
         block_index: wp.array2d(dtype=wp.int32),
         write_blocks: int,
         f: wp.array(dtype=vec3),
@@ -175,7 +177,9 @@ def fem_kernels(scalar):
         energy: wp.array(dtype=scalar),
         blocks: wp.array(dtype=mat33),
     ):
-        """Elastic forces f += -V P g_j, Kw += K_co w, and (if write_blocks) k_scale*K_co into blocks."""
+        """Elastic forces f += -V P g_j, Kw += K_co w, and (if write_blocks) (scale_b beta_e + scale_1) K_co
+        into blocks, beta_e = beta[e] the element's Rayleigh stiffness coefficient [s] (the step passes
+        scale_b = h, scale_1 = h^2: h b_e + h^2; scale_b = 0, scale_1 = 1 gives K_co itself)."""
         e = wp.tid()
         B = Bm[e]
         F = deformation_gradient(x, tets, e, B)
@@ -202,6 +206,7 @@ def fem_kernels(scalar):
             wp.atomic_sub(f, nj, V * (P * gj))
             wp.atomic_add(Kw, nj, V * (R * (Pw * gj)))
         if write_blocks != 0:
+            k_scale = scale_b * beta[e] + scale_1
             # K0_kj = K0_jk^T: each pair's rotated block once, its transpose for the other side
             for j in range(4):
                 for k in range(j, 4):
@@ -214,8 +219,9 @@ def fem_kernels(scalar):
     @kernel()
     def gather_blocks(
         mass_blocks: wp.array(dtype=mat33),
-        c_mass: scalar,
-        k_scale: scalar,
+        h: scalar,
+        alpha: wp.array(dtype=scalar),
+        beta: wp.array(dtype=scalar),
         contrib_offsets: wp.array(dtype=wp.int32),
         contrib: wp.array(dtype=wp.int32),
         Bm: wp.array(dtype=mat33),
@@ -229,21 +235,24 @@ def fem_kernels(scalar):
         blocks: wp.array(dtype=mat33),
     ):
         """One thread per nonzero block b = (i, j) of the step matrix, no atomics:
-        blocks[b] = c_mass M_b + k_scale sum R_e K0_e,jk R_e^T over the (tet e, local pair jk)
-        that touch it (contrib[t] = 16 e + 4 j + k for t in contrib_offsets[b] .. [b + 1], the
-        element rotations R_e of the force kernel), then project_fixed_blocks' rule. The same
-        matrix as set_scaled + corotated_forces(write_blocks=1) + project_fixed_blocks."""
+        blocks[b] = (1 + h a_i) M_b + sum (h b_e + h^2) R_e K0_e,jk R_e^T over the (tet e, local
+        pair jk) that touch it (contrib[t] = 16 e + 4 j + k for t in contrib_offsets[b] .. [b + 1],
+        the element rotations R_e of the force kernel), a_i = alpha[i] the Rayleigh mass
+        coefficient of node i [1/s], b_e = beta[e] the stiffness one of tet e [s]; then
+        project_fixed_blocks' rule. The same matrix as mass_step_blocks +
+        corotated_forces(write_blocks=1) + project_fixed_blocks."""
         b = wp.tid()
-        acc = c_mass * mass_blocks[b]
+        r = block_row[b]
+        col = block_col[b]
+        acc = (scalar(1.0) + h * alpha[r]) * mass_blocks[b]
         for t in range(contrib_offsets[b], contrib_offsets[b + 1]):
             c = contrib[t]
             e = c // 16
             jk = c - 16 * e
             j = jk // 4
             R = rot[e]
+            k_scale = h * beta[e] + h * h
             acc = acc + k_scale * (R * rest_block(Bm[e], vol[e], mu[e], lam[e], j, jk - 4 * j) * wp.transpose(R))
-        r = block_row[b]
-        col = block_col[b]
         if touches_fixed(r, col, fixed):
             acc = fixed_block(r, col)
         blocks[b] = acc
@@ -297,9 +306,18 @@ def fem_kernels(scalar):
                     wp.atomic_add(blocks, block_index[e, j * 4 + k], blk)
 
     @kernel()
-    def set_scaled(src: wp.array(dtype=mat33), c: scalar, dst: wp.array(dtype=mat33)):
-        i = wp.tid()
-        dst[i] = c * src[i]
+    def mass_step_blocks(
+        mass_blocks: wp.array(dtype=mat33),
+        block_row: wp.array(dtype=wp.int32),
+        h: scalar,
+        alpha: wp.array(dtype=scalar),
+        blocks: wp.array(dtype=mat33),
+    ):
+        """blocks[b] = (1 + h a_i) M_b, i the block's row and a_i = alpha[i] its node's Rayleigh
+        mass coefficient [1/s] (one thread per nonzero block; a block's row and column nodes belong
+        to one robot of a batch, so this is (M + h diag(a) M)_b)."""
+        b = wp.tid()
+        blocks[b] = (scalar(1.0) + h * alpha[block_row[b]]) * mass_blocks[b]
 
     @kernel()
     def project_fixed_blocks(
@@ -330,15 +348,17 @@ def fem_kernels(scalar):
         Mv_n: wp.array(dtype=vec3),
         fixed: wp.array(dtype=wp.int32),
         h: scalar,
-        alpha: scalar,
+        alpha: wp.array(dtype=scalar),
         rhs: wp.array(dtype=vec3),
     ):
-        """rhs = h (f_el + f_ext + f_cable - alpha M v - K w) - (M v - M v_n), zero on fixed nodes."""
+        """rhs = h (f_el + f_ext + f_cable - a_i (M v)_i - K w) - (M v - M v_n), zero on fixed nodes;
+        a_i = alpha[i] the Rayleigh mass coefficient of node i [1/s] (M is block-diagonal over the
+        robots of a batch, so a_i (M v)_i is (diag(a) M v)_i)."""
         i = wp.tid()
         if fixed[i] != 0:
             rhs[i] = vec3()
         else:
-            rhs[i] = h * (f_el[i] + f_ext[i] + f_cable[i] - alpha * Mv[i] - Kw[i]) - (Mv[i] - Mv_n[i])
+            rhs[i] = h * (f_el[i] + f_ext[i] + f_cable[i] - alpha[i] * Mv[i] - Kw[i]) - (Mv[i] - Mv_n[i])
 
     @kernel()
     def damping_work_vector(
@@ -346,12 +366,14 @@ def fem_kernels(scalar):
         q_n: wp.array(dtype=vec3),
         y: wp.array(dtype=vec3),
         h: scalar,
-        beta: scalar,
+        beta: wp.array(dtype=scalar),
         out: wp.array(dtype=vec3),
     ):
-        """w = beta v + (q_n + h v - y): K w gathers the stiffness damping and the implicit position term."""
+        """w = b_i v + (q_n + h v - y), b_i = beta[i] the Rayleigh stiffness coefficient of node i [s]:
+        K w gathers the stiffness damping and the implicit position term (K is block-diagonal over
+        the robots of a batch, so K diag(b) v is diag(b) K v)."""
         i = wp.tid()
-        out[i] = beta * v[i] + (q_n[i] + h * v[i] - y[i])
+        out[i] = beta[i] * v[i] + (q_n[i] + h * v[i] - y[i])
 
     @kernel()
     def update_state(
@@ -416,7 +438,7 @@ def fem_kernels(scalar):
         corotated_forces=corotated_forces,
         tangent_blocks=tangent_blocks,
         gather_blocks=gather_blocks,
-        set_scaled=set_scaled,
+        mass_step_blocks=mass_step_blocks,
         project_fixed_blocks=project_fixed_blocks,
         lumped_mass_times=lumped_mass_times,
         step_rhs=step_rhs,

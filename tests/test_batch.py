@@ -33,11 +33,18 @@ def test_batched_robots_match_their_runs_alone(device, solver, tol):
 
 
 def test_batch_rejects_mixed_step_parameters():
+    """Gravity, polar_iterations and the mass kind are shared by a batch (per-robot Rayleigh
+    coefficients are not: tests/test_batch_damping.py)."""
     a = beam(2e5, (4, 1, 1))
     mesh = ws.mesh.beam(size=(0.05, 0.01, 0.01), cells=(4, 1, 1))
-    b = ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0), rayleigh_mass=0.9)
-    with pytest.raises(ws.ModelError, match="Rayleigh"):
-        batch([a, b])
+    other = lambda **kw: ws.SoftRobot(mesh, ws.Material(2e5, 0.3, 1000.0), **kw)
+    with pytest.raises(ws.ModelError, match="robot 1 has gravity"):
+        batch([a, other(gravity=(0.0, 0.0, -9.81))])
+    with pytest.raises(ws.ModelError, match="robot 1 has polar_iterations=2"):
+        batch([a, other(polar_iterations=2)])
+    with pytest.raises(ws.ModelError, match="robot 1 uses mass='consistent'"):
+        batch([a, other(mass="consistent")])
+    batch([a, other(rayleigh_mass=0.9)])  # another Rayleigh pair: accepted
     with pytest.raises(ws.ModelError, match="at least one"):
         batch([])
 

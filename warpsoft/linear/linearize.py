@@ -7,7 +7,8 @@ with, over the free DOFs (node-major, 3 * node + axis):
         (the exact corotated tangent; a constant-tension cable is conservative
         with potential u l(q), hence the cable term);
     D = -d(damping force)/dv at (q0, 0) = a M + b K_co(q0), Rayleigh with the
-        SPD corotated stiffness that the time step uses;
+        SPD corotated stiffness that the time step uses (a batch of robots of
+        different coefficients: diag(a) M + diag(b) K_co, each DOF its robot's);
     H = -dl/dq at q0 (m x n; the force is H^T u).
 """
 from __future__ import annotations
@@ -57,12 +58,21 @@ def linearize(robot, u0=None, *, equilibrium: Equilibrium | None = None, output_
     K = ((K + K.T) * 0.5).tocsr()
     Kco = fem.corotated_stiffness(model, q0).tocsr()[free][:, free]
     M = fem.mass_matrix(model).tocsr()[free][:, free]
-    D = (robot.rayleigh_mass * M + robot.rayleigh_stiffness * Kco).tocsr()
+    info = dict(equilibrium_iterations=equilibrium.iterations, equilibrium_residual=equilibrium.residual,
+                tangent_asymmetry=float(asym))
+    if robot.uniform_rayleigh:
+        D = (robot.rayleigh_mass * M + robot.rayleigh_stiffness * Kco).tocsr()
+        info.update(rayleigh_mass=robot.rayleigh_mass, rayleigh_stiffness=robot.rayleigh_stiffness)
+    else:  # a batch of robots of different (a, b): M and K_co are block-diagonal over the robots
+        a, b = (np.repeat(c, 3)[free] for c in robot.rayleigh_per_node())
+        D = (sp.diags(a) @ M + sp.diags(b) @ Kco).tocsr()
+        layout = robot.batch_layout
+        # no one (a, b) to record: per robot instead (warpsoft.control's rayleigh_fit then fits one)
+        info.update(rayleigh_mass_per_robot=np.asarray(layout.rayleigh_mass).tolist(),
+                    rayleigh_stiffness_per_robot=np.asarray(layout.rayleigh_stiffness).tolist(),
+                    batch_node_offsets=np.asarray(layout.node_offsets).tolist())
     H = sp.csr_matrix(robot.actuation_matrix(q0)[:, free])
     if output_nodes is None:
         output_nodes = default_output_nodes(robot)
-    info = dict(equilibrium_iterations=equilibrium.iterations, equilibrium_residual=equilibrium.residual,
-                tangent_asymmetry=float(asym), rayleigh_mass=robot.rayleigh_mass,
-                rayleigh_stiffness=robot.rayleigh_stiffness, cable_names=[c.name for c in robot.cables],
-                robot_fingerprint=robot.fingerprint())
+    info.update(cable_names=[c.name for c in robot.cables], robot_fingerprint=robot.fingerprint())
     return LinearModel(M, K, D, H, free, q0, u0, num_nodes=robot.num_nodes, output_nodes=output_nodes, info=info)

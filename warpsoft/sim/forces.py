@@ -39,7 +39,8 @@ def elastic_forces(model, q, w=None, stiffness=False):
     blocks = wp.zeros(model.nnzb if stiffness else 1, dtype=model.mat33, device=dev)
     wp.launch(k["corotated_forces"], model.num_tets, device=dev, inputs=[
         x, wv, model.tets, model.Bm, model.vol, model.mu, model.lam, model.polar_iterations,
-        model.scalar(1.0), model.block_index, int(stiffness), f, Kw, rot, energy, blocks])
+        model.scalar(0.0), model.scalar(1.0), model.rayleigh_b_tet,  # blocks scaled by 0 b_e + 1: K_co itself
+        model.block_index, int(stiffness), f, Kw, rot, energy, blocks])
     out = dict(f=f.numpy().astype(np.float64), energy=energy.numpy().astype(np.float64),
                rotations=rot.numpy().astype(np.float64))
     if w is not None:

@@ -75,8 +75,12 @@ class Model:
     `tets`, inverse rest shape matrices `Bm` [1/m], volumes `vol` [m^3], Lame
     parameters `mu`, `lam` [Pa], lumped node masses `mass` [kg] (the diagonal of
     M when the mass is lumped), `fixed` (1 for a fixed node), `f_ext` gravity
-    forces [N]; the mass matrix `M` as BSR (3x3 blocks) on the mesh's pattern (`new_matrix`
-    makes another on it, as the solvers' step matrix); cables as flat point/segment tables.
+    forces [N]; the Rayleigh damping D = diag(a) M + diag(b) K as `rayleigh_a` (a per node
+    [1/s]), `rayleigh_b` (b per node [s]) and `rayleigh_b_tet` (b per tetrahedron [s]): the
+    coefficients of each node's and element's robot (constant for one robot; exact for a batch,
+    whose M and K are block-diagonal over its robots); the mass matrix `M` as BSR (3x3 blocks)
+    on the mesh's pattern (`new_matrix` makes another on it, as the solvers' step matrix);
+    cables as flat point/segment tables.
     """
 
     def __init__(self, robot, device=None, dtype="float64"):
@@ -104,8 +108,11 @@ class Model:
         self.mass = wp.array(robot.lumped_masses.astype(npd), dtype=self.scalar, device=dev)
         self.fixed = wp.array(robot.fixed_mask.astype(np.int32), dtype=wp.int32, device=dev)
         self.f_ext = wp.array(robot.external_forces().astype(npd), dtype=self.vec3, device=dev)
-        self.alpha = float(robot.rayleigh_mass)
-        self.beta = float(robot.rayleigh_stiffness)
+        a, b = robot.rayleigh_per_node()
+        self.rayleigh_a = wp.array(a.astype(npd), dtype=self.scalar, device=dev)
+        self.rayleigh_b = wp.array(b.astype(npd), dtype=self.scalar, device=dev)
+        # a tetrahedron's nodes belong to one robot: its b is its first node's
+        self.rayleigh_b_tet = wp.array(b[tets[:, 0]].astype(npd), dtype=self.scalar, device=dev)
         self.polar_iterations = int(robot.polar_iterations)
         layout = getattr(robot, "batch_layout", None)
         # scalar-DOF offsets of independent robots in a batch (None: one robot)

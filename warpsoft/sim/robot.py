@@ -41,7 +41,9 @@ class SoftRobot:
         mesh: a `TetMesh` (node positions in metres).
         material: a `Material` (scalar or per-element parameters).
         rayleigh_mass, rayleigh_stiffness: Rayleigh damping D = a M + b K(q)
-            with a [1/s] and b [s], K the corotated stiffness of the step.
+            with a [1/s] and b [s], K the corotated stiffness of the step. (A robot joined by
+            `warpsoft.batch` from robots of different coefficients has None here and the
+            per-robot values on its `batch_layout`: see `rayleigh_per_node`.)
         gravity: acceleration [m/s^2].
         mass: "lumped" (from element volumes, default), "consistent", or
             "uniform" (SOFA's UniformMass: `total_mass` [kg] split equally over
@@ -200,6 +202,29 @@ class SoftRobot:
         return np.flatnonzero(np.repeat(~self.fixed_mask, 3))
 
     @property
+    def uniform_rayleigh(self) -> bool:
+        """Whether one (a, b) holds for every node (False only for a batch of robots of different
+        Rayleigh coefficients)."""
+        return self.rayleigh_mass is not None and self.rayleigh_stiffness is not None
+
+    def rayleigh_per_node(self) -> tuple[np.ndarray, np.ndarray]:
+        """(a, b): the Rayleigh coefficients of every node's robot, (N,) each, a [1/s] and b [s]
+        (D = diag(a) M + diag(b) K, exact since M and K are block-diagonal over a batch's robots).
+        Constant for one robot; per robot for a batch (`batch_layout.rayleigh_mass` and
+        `.rayleigh_stiffness`, one value per robot)."""
+        N = self.num_nodes
+        if self.uniform_rayleigh:
+            return np.full(N, self.rayleigh_mass), np.full(N, self.rayleigh_stiffness)
+        layout = self.batch_layout
+        if layout is None or layout.rayleigh_mass is None or layout.rayleigh_stiffness is None:
+            raise ModelError("SoftRobot: rayleigh_mass / rayleigh_stiffness is None, but the robot is no batch with "
+                             "per-robot values (batch_layout.rayleigh_mass, .rayleigh_stiffness); give both as "
+                             "numbers >= 0 (a [1/s], b [s])")
+        counts = np.diff(np.asarray(layout.node_offsets))
+        return (np.repeat(np.asarray(layout.rayleigh_mass, dtype=np.float64), counts),
+                np.repeat(np.asarray(layout.rayleigh_stiffness, dtype=np.float64), counts))
+
+    @property
     def lumped_masses(self) -> np.ndarray:
         """(N,) node masses [kg]: the row sums of M (gravity acts on these)."""
         N = self.num_nodes
@@ -327,14 +352,17 @@ class SoftRobot:
 
     def fingerprint(self) -> str:
         """A short hash of what the linear model depends on: rest nodes, elements, material per
-        element, Rayleigh coefficients, gravity, node masses, fixed nodes and the cables' force
-        directions at rest. A controller records its design robot's, and a simulator of a robot
-        with another fingerprint refuses it unless told (`Controller.feedback_for(allow_mismatch=True)`)."""
+        element, Rayleigh coefficients (one pair, or a batch's per-robot pairs where they differ),
+        gravity, node masses, fixed nodes and the cables' force directions at rest. A controller
+        records its design robot's, and a simulator of a robot with another fingerprint refuses it
+        unless told (`Controller.feedback_for(allow_mismatch=True)`)."""
         import hashlib
 
         h = hashlib.sha256()
+        # one pair (a single robot's fingerprint is unchanged by per-robot damping), else (2, N) per node
+        rayleigh = (self.rayleigh_mass, self.rayleigh_stiffness) if self.uniform_rayleigh else self.rayleigh_per_node()
         parts = (self.mesh.nodes, self.mesh.tets, self.mu, self.lam, self.density, self.gravity, self.fixed_mask,
-                 (self.rayleigh_mass, self.rayleigh_stiffness), self.lumped_masses, self.actuation_matrix())
+                 rayleigh, self.lumped_masses, self.actuation_matrix())
         for a in parts:
             a = np.asarray(a)
             h.update(str(a.shape).encode())

@@ -1,7 +1,8 @@
 """Implicit (backward) Euler, as SOFA's EulerImplicitSolver (paper section II-A).
 
 With h the time step, M the mass, K the corotated stiffness R K_e R^T at the
-linearisation point y and D = a M + b K (Rayleigh), one step solves
+linearisation point y and D = a M + b K (Rayleigh; a and b per robot of a batch, the
+model's per-node and per-element arrays: D = diag(a) M + diag(b) K), one step solves
 
     (M + h D + h^2 K) dv = h (f(y, v_k) - K (q_n + h v_k - y)) - M (v_k - v_n)
     v_{k+1} = v_k + dv,   y_{k+1} = q_{n+1} = q_n + h v_{k+1}
@@ -172,17 +173,18 @@ class ImplicitEuler:
         m, k, dev = self.model, self.model.kernels, self.model.device
         S = m.scalar
         gather = self.assembly is not None
-        if not gather:
-            wp.launch(k["set_scaled"], m.nnzb, inputs=[m.M.values, S(1.0 + h * m.alpha), self.A.values], device=dev)
+        if not gather:  # (1 + h a_i) M
+            wp.launch(k["mass_step_blocks"], m.nnzb, inputs=[m.M.values, m.block_row, S(h), m.rayleigh_a,
+                                                             self.A.values], device=dev)
         self.f_el.zero_()
         self.Kw.zero_()
-        wp.launch(k["damping_work_vector"], m.num_nodes, inputs=[v_k, q_n, y, S(h), S(m.beta), self.w], device=dev)
+        wp.launch(k["damping_work_vector"], m.num_nodes, inputs=[v_k, q_n, y, S(h), m.rayleigh_b, self.w], device=dev)
         wp.launch(k["corotated_forces"], m.num_tets, device=dev, inputs=[
-            y, self.w, m.tets, m.Bm, m.vol, m.mu, m.lam, m.polar_iterations, S(h * m.beta + h * h),
+            y, self.w, m.tets, m.Bm, m.vol, m.mu, m.lam, m.polar_iterations, S(h), S(h * h), m.rayleigh_b_tet,
             m.block_index, 0 if gather else 1, self.f_el, self.Kw, self.rot, self.energy, self.A.values])
         if gather:  # the blocks from the element rotations just written, mass and fixed nodes included
             self.assembly.assemble(h)
-        # the elastic kernel scales the blocks it writes by h b + h^2; Kw holds K w unscaled
+        # the elastic kernel scales the blocks it writes by h b_e + h^2; Kw holds K w unscaled
         self.f_c.zero_()
         self.lengths.zero_()
         if m.num_segments:
@@ -193,7 +195,7 @@ class ImplicitEuler:
         if first:
             wp.copy(self.Mv_n, self.Mv)
         wp.launch(k["step_rhs"], m.num_nodes, device=dev, inputs=[
-            self.f_el, m.f_ext, self.f_c, self.Kw, self.Mv, self.Mv_n, m.fixed, S(h), S(m.alpha), self.rhs])
+            self.f_el, m.f_ext, self.f_c, self.Kw, self.Mv, self.Mv_n, m.fixed, S(h), m.rayleigh_a, self.rhs])
         if not gather:
             wp.launch(k["project_fixed_blocks"], m.nnzb, inputs=[m.block_row, m.block_col, m.fixed, self.A.values],
                       device=dev)

@@ -13,8 +13,10 @@ block-diagonal of one rotation per node (the polar factor of the volume-weighted
 rotations of the node's tetrahedra, refreshed on the device each step). Its cost is one dense
 product per iteration (n^2 stored values for n DOFs per robot), so `AutoPreconditioner` takes it
 for robots of up to `dense_max_dofs` DOFs and `BlockJacobi` (z = D^{-1} r, D the 3x3 diagonal
-blocks of A) above. The robots of a batch with the same mesh share one A_0^{-1}. Iteration counts
-are in BENCHMARKS.md (bench_preconditioner.py).
+blocks of A) above. The robots of a batch with the same mesh share one A_0^{-1}, the first robot's
+(its material and Rayleigh coefficients): for robots of other materials or damping it is a
+further approximation of their own A_0^{-1}, which changes the iteration count, not the converged
+solve. Iteration counts are in BENCHMARKS.md (bench_preconditioner.py).
 
 The contract every preconditioner keeps is the `Preconditioner` protocol below. Experimental
 ones (a two-level coarse correction, the rest inverse's HODLR form and library-GEMM product) are
@@ -144,8 +146,9 @@ def same_mesh_blocks(model, blocks, name):
 
 
 def rest_matrix(solver, h, robot_nodes):
-    """A_0 of the first robot: the step matrix at step h [s] assembled at the rest shape, on the
-    host (scipy BSR; only the first robot's blocks travel: a batch is block-diagonal)."""
+    """A_0 of the first robot: the step matrix (1 + h a) M + (h b + h^2) K_0 at step h [s]
+    assembled at the rest shape with that robot's Rayleigh a, b, on the host (scipy BSR; only the
+    first robot's blocks travel: a batch is block-diagonal)."""
     m = solver.model
     zero_v = wp.zeros(m.num_nodes, dtype=m.vec3, device=m.device)
     tens = wp.zeros(max(m.num_cables, 1), dtype=m.scalar, device=m.device)

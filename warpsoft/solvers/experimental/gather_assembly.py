@@ -36,5 +36,5 @@ class GatherAssembly:
         m, s = self.model, self.integrator
         S = m.scalar
         wp.launch(m.kernels["gather_blocks"], m.nnzb, device=m.device, inputs=[
-            m.M.values, S(1.0 + h * m.alpha), S(h * m.beta + h * h), self.contrib_offsets, self.contrib,
+            m.M.values, S(h), m.rayleigh_a, m.rayleigh_b_tet, self.contrib_offsets, self.contrib,
             m.Bm, m.vol, m.mu, m.lam, s.rot, m.block_row, m.block_col, m.fixed, s.A.values])
