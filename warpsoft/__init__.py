@@ -30,13 +30,14 @@ from warpsoft.sim.material import Material
 from warpsoft.sim.robot import SoftRobot
 from warpsoft.sim.simulator import Simulator
 from warpsoft.sim.trajectory import Trajectory
+from warpsoft.sweep import sweep
 
 __version__ = "0.1.0"
 
 __all__ = [
     # the robot and its simulation
     "TetMesh", "Material", "Cable", "SoftRobot", "Simulator", "Trajectory", "batch", "trunk_robot",
-    "softrobots_trunk",
+    "softrobots_trunk", "sweep",
     # linearisation, reduction, control
     "Equilibrium", "LinearModel", "Snapshots", "collect_snapshots", "Projection", "ReducedModel", "pod", "modal",
     "sobt", "design_controller", "Controller", "Certificate", "StateFeedback", "choose_eps", "lqr_gain",
