@@ -21,6 +21,7 @@ gains are safe in the loop that runs.
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg as sla
 import warp as wp
 
 from warpsoft.kernels.feedback_law import controller_kernels
@@ -92,6 +93,46 @@ class StateFeedback:
         self._u_applied_device = False  # the last implicit step ran on the device (u in self.u_applied)
         self._device = None  # buffers of the device-side Woodbury solve, made on first use
         self.steps = 0
+
+    @classmethod
+    def batched(cls, simulator, layout, gains, Wv, Wd, free_dofs, q_eq, u0, **kwargs):
+        """One feedback for a batch of copies of one robot (`ws.batch` of robots on one mesh, with their
+        own materials): robot k runs u_k = u0_k + L_k W^T (x_k - x_eq_k) with the bases Wv, Wd of one
+        robot (n x r_v, n x r_d over its free DOFs) and its own gain L_k (m x r, velocity columns first).
+
+        gains: B gains; q_eq: one (3N,) equilibrium for all or B of them; u0: (m,) or B of them.
+        The joined law is a block-diagonal gain on block-diagonal bases, ordered as the single
+        robot's (all velocity coordinates, then all displacement ones)."""
+        B = layout.size
+        gains = [np.asarray(L, dtype=np.float64) for L in gains]
+        if len(gains) != B:
+            raise ModelError(f"StateFeedback.batched: {len(gains)} gains for a batch of {B} robots")
+        Wv, Wd = np.asarray(Wv, dtype=np.float64), np.asarray(Wd, dtype=np.float64)
+        free = np.asarray(free_dofs, dtype=np.int64)
+        nodes = np.diff(layout.node_offsets)
+        if np.any(nodes != nodes[0]):
+            raise ModelError("StateFeedback.batched: the robots of the batch have different meshes; it needs "
+                             "copies of one robot (one basis for all)")
+        r_v = Wv.shape[1]
+        for k, L in enumerate(gains):
+            if L.shape != gains[0].shape or L.shape[1] != r_v + Wd.shape[1]:
+                raise ModelError(f"StateFeedback.batched: gain {k} has shape {L.shape}, expected "
+                                 f"{(gains[0].shape[0], r_v + Wd.shape[1])}")
+        n3 = 3 * int(nodes[0])
+        m = gains[0].shape[0]
+
+        def per_robot(a, size, name):     # one array for all robots, or B of them
+            if np.size(a) == size:
+                return [np.asarray(a, dtype=np.float64).ravel()] * B
+            parts = [np.asarray(x, dtype=np.float64).ravel() for x in a]
+            if len(parts) != B or any(x.size != size for x in parts):
+                raise ModelError(f"StateFeedback.batched: {name} must be one array of {size} values or {B} of them")
+            return parts
+        q_eqs, u0s = per_robot(q_eq, n3, "q_eq"), per_robot(u0, m, "u0")
+        L_b = np.hstack([sla.block_diag(*[L[:, :r_v] for L in gains]), sla.block_diag(*[L[:, r_v:] for L in gains])])
+        return cls(simulator, L_b, sla.block_diag(*[Wv] * B), sla.block_diag(*[Wd] * B),
+                   np.concatenate([free + k * n3 for k in range(B)]), np.concatenate(q_eqs), np.concatenate(u0s),
+                   **kwargs)
 
     # ------------------------------------------------------------ per step
     def evaluate(self, q, v, h, tensions):
