@@ -13,6 +13,7 @@ robots) and `cli` sit on top.
 from warpsoft import io, mesh, solvers
 from warpsoft.control.design import Certificate, Controller, choose_eps, design_controller, lqr_gain, open_loop_decay
 from warpsoft.control.feedback import StateFeedback
+from warpsoft.control.inverse_statics import InverseStaticsResult, inverse_statics
 from warpsoft.errors import (CertificateFailed, ConvergenceError, FileFormatError, InvalidEps,
                              InvertedElementsError, LMIInfeasible, MeshError, MissingFolderError, ModelError,
                              ReductionError, SimulationError, Undecided, USDExportError, WarpsoftError)
@@ -27,6 +28,7 @@ from warpsoft.robots import softrobots_trunk, trunk_robot
 from warpsoft.sim.batch import batch
 from warpsoft.sim.cable import Cable
 from warpsoft.sim.material import Material
+from warpsoft.sim.points import EmbeddedPoints, embed_points
 from warpsoft.sim.robot import SoftRobot
 from warpsoft.sim.simulator import Simulator
 from warpsoft.sim.trajectory import Trajectory
@@ -42,6 +44,8 @@ __all__ = [
     "Equilibrium", "LinearModel", "Snapshots", "collect_snapshots", "Projection", "ReducedModel", "pod", "modal",
     "sobt", "design_controller", "Controller", "Certificate", "StateFeedback", "choose_eps", "lqr_gain",
     "open_loop_decay",
+    # inverse statics, points of the body (effectors, markers)
+    "inverse_statics", "InverseStaticsResult", "EmbeddedPoints", "embed_points",
     # subpackages and output modules
     "mesh", "solvers", "io", "usd", "metrics", "plots",
     # errors

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from warpsoft.errors import ModelError
+from warpsoft.sim.points import check_tolerance, locate_in_mesh
 
 log = logging.getLogger("warpsoft")
 
@@ -115,14 +116,7 @@ def embed_cable(mesh, points, *, name: str, pull_point: bool = False, tolerance=
     tetrahedron's edge length; >= 0, inf for no limit, NaN refused) raises ModelError naming the point. With
     `pull_point=True` the first point is a fixed point in space (not embedded).
     """
-    if tolerance is not None:
-        try:
-            tol = float(tolerance)
-        except (TypeError, ValueError):
-            tol = float("nan")
-        if not tol >= 0.0:  # NaN too: it would turn the distance check off
-            raise ModelError(f"cable {name!r}: tolerance must be a distance >= 0 [m] (how far outside the mesh a routing "
-                             f"point may lie; None: the local element size, inf: no limit); got {tolerance!r}")
+    tolerance = check_tolerance(tolerance, f"cable {name!r}", "routing point")
     try:
         pts = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -145,10 +139,9 @@ def embed_cable(mesh, points, *, name: str, pull_point: bool = False, tolerance=
     first = 1 if pull_point else 0
     report = []
     if first < k:
-        tet_ids, bary, dist = mesh.locate(pts[first:])
-        sizes = mesh.element_size()
+        tet_ids, bary, dist, limit = locate_in_mesh(mesh, pts[first:], tolerance)
         for j, p in enumerate(range(first, k)):
-            tol = sizes[tet_ids[j]] if tolerance is None else float(tolerance)
+            tol = limit[j]
             if dist[j] > tol:
                 hint = " (is it a pull point off the body? pass pull_point=True)" if p == 0 else ""
                 raise ModelError(
