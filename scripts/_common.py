@@ -7,7 +7,8 @@ from their own folder, and never each other).
 - `time_steps`: the median wall time of a step;
 - parsers of the scripts' option specs into solver objects: `guess_spec`, `gemm_specs`,
   `blas_specs`;
-- scipy references of the preconditioner studies: `cg_iterations`, `nodal_rotations`.
+- scipy references of the preconditioner studies: `cg_iterations`, `nodal_rotations`;
+- the certificates' studies: `modal_projection` (a modal basis) and `FactorCounter`.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import scipy.sparse.linalg as spla
 import warp as wp
 
 import warpsoft as ws
+from warpsoft.control import inertia
 from warpsoft.solvers import ProjectionGuess
 from warpsoft.solvers.initial_guess import INITIAL_GUESSES, PROJECTION
 
@@ -148,3 +150,34 @@ def nodal_rotations(robot, element_rotations):
         np.add.at(acc, robot.mesh.tets[:, j], element_rotations * robot.volumes[:, None, None])
     U, _, Vt = np.linalg.svd(acc)
     return U @ Vt
+
+
+def modal_projection(lin, r_v=3, r_d=3):
+    """The lowest r_v, r_d modes of (K, M), M-orthonormal, as a mass-inner-product Projection."""
+    w, Phi = spla.eigsh(lin.K.tocsc(), k=max(r_v, r_d), M=lin.M.tocsc(), sigma=0.0, which="LM",
+                        v0=np.random.default_rng(0).standard_normal(lin.n))
+    Phi = Phi[:, np.argsort(w)]
+    Phi = Phi / np.sqrt(np.einsum("ij,ij->j", Phi, lin.M @ Phi))
+    Vv, Vd = Phi[:, :r_v], Phi[:, :r_d]
+    return ws.Projection(Vv, Vd, lin.M @ Vv, lin.M @ Vd, inner_product="mass")
+
+
+class FactorCounter:
+    """Counts the sparse LDL^T factorisations (warpsoft.control.inertia) of at least `size` rows made
+    while active (the unit the certificates' cost is counted in)."""
+
+    def __init__(self, size):
+        self.size, self.count, self._orig = size, 0, None
+
+    def __enter__(self):
+        self._orig = inertia._ldl_sparse
+
+        def counted(Ah, shift, rigorous):
+            if Ah.shape[0] >= self.size:
+                self.count += 1
+            return self._orig(Ah, shift, rigorous)
+        inertia._ldl_sparse = counted
+        return self
+
+    def __exit__(self, *exc):
+        inertia._ldl_sparse = self._orig

@@ -22,42 +22,11 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import generated_trunk, shared_trunk  # noqa: E402
+from _common import FactorCounter, generated_trunk, modal_projection, shared_trunk  # noqa: E402
 
-import warpsoft as ws  # noqa: E402
 from warpsoft.cli import quiet_warp  # noqa: E402
-from warpsoft.control import inertia  # noqa: E402
 from warpsoft.control.design import design_controller  # noqa: E402
 from warpsoft.control.lyapunov import Lyapunov  # noqa: E402
-
-
-def modal_projection(lin, r_v=3, r_d=3):
-    w, Phi = spla.eigsh(lin.K.tocsc(), k=max(r_v, r_d), M=lin.M.tocsc(), sigma=0.0, which="LM",
-                        v0=np.random.default_rng(0).standard_normal(lin.n))
-    Phi = Phi[:, np.argsort(w)]
-    Phi = Phi / np.sqrt(np.einsum("ij,ij->j", Phi, lin.M @ Phi))
-    Vv, Vd = Phi[:, :r_v], Phi[:, :r_d]
-    return ws.Projection(Vv, Vd, lin.M @ Vv, lin.M @ Vd, inner_product="mass")
-
-
-class FactorCounter:
-    """Counts the sparse LDL^T factorisations of at least `size` rows made while active."""
-
-    def __init__(self, size):
-        self.size, self.count, self._orig = size, 0, None
-
-    def __enter__(self):
-        self._orig = inertia._ldl_sparse
-
-        def counted(Ah, shift, rigorous):
-            if Ah.shape[0] >= self.size:
-                self.count += 1
-            return self._orig(Ah, shift, rigorous)
-        inertia._ldl_sparse = counted
-        return self
-
-    def __exit__(self, *exc):
-        inertia._ldl_sparse = self._orig
 
 
 def measure(lin, proj, dt, repeats):

@@ -48,11 +48,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from warpsoft.control import lmi, sampled
-from warpsoft.control.design import (DEEPEN_BLENDS, Certificate, Controller, _attach, _jsonable, _proj_parts,
-                                     certify)
+from warpsoft.control import lmi, sampled, search
+from warpsoft.control.design import (DEEPEN_BLENDS, FALLBACK_BACKOFFS, Certificate, Controller, _attach, _jsonable,
+                                     _proj_parts, certify)
 from warpsoft.control.lyapunov import Lyapunov, as_lyapunov
-from warpsoft.control.search import choose_lyapunov
 from warpsoft.errors import InvalidEps, LMIInfeasible, ModelError
 
 __all__ = ["ParameterBox", "vertex_models", "scaled_model", "robust_design", "certify_robust", "RobustTest",
@@ -115,6 +114,13 @@ class ParameterBox:
         factors, the lowest modulus and the highest density (modal damping a + b omega^2, omega^2 ~ E / rho)."""
         want = dict(young=self.young[0], density=self.density[1], rayleigh_mass=self.rayleigh_mass[0],
                     rayleigh_stiffness=self.rayleigh_stiffness[0])
+        return self.vertices().index(want)
+
+    def most_damped(self):
+        """The index in :meth:`vertices` of the vertex whose modes are most damped (the opposite corner of
+        :meth:`least_damped`: there the stiff modes are overdamped and slowest, near 1 / b)."""
+        want = dict(young=self.young[1], density=self.density[0], rayleigh_mass=self.rayleigh_mass[1],
+                    rayleigh_stiffness=self.rayleigh_stiffness[1])
         return self.vertices().index(want)
 
     def contains(self, factors, tol=1e-12):
@@ -227,7 +233,7 @@ def _vertex_norms(whitened, ratios, Lh):
     return [float(np.linalg.norm(A @ (S12 + ratio * Lh) @ B, 2)) for (A, B, S12), ratio in zip(whitened, ratios)]
 
 
-def _common_gain_sdp(tests, objective="deepest", depth_rel=1e-3, solver="CLARABEL"):
+def _common_gain_sdp(tests, objective="deepest", depth_rel=0.05, solver="CLARABEL"):
     """The common gain: the vertex j condition is ||A_j (S12_j + G_j o L) B_j||_2 < 1 (:func:`_whitened`,
     G_j o L the gain in vertex j's scaling). "deepest": max t with every norm <= 1 - t; "min_gain":
     min ||L||_F with every norm <= 1 - depth_rel t*. The variable is the gain in the first vertex's
@@ -331,7 +337,7 @@ def certify_robust(lin, proj, L, box, lyapunov, decay=0.0, margin=0.0, *, dt=Non
                        None if dt is None else float(dt), lyap.as_dict())
 
 
-def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain", decay="max", backoff=None,
+def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain", decay="max", backoff=0.9,
                   margin=0.05, rtol=0.05, rayleigh=None, u0=None, nominal=None, first_guess=None):
     """One gain L with V(theta) decreasing at the rate lambda for every model in ``box`` (module docstring).
 
@@ -340,7 +346,8 @@ def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain
         ``nominal.certificate.lyapunov``; or a :class:`Lyapunov`. P(theta) > 0 is checked at every vertex.
     dt: None for the continuous loop, or the sampled loop's step [s] (as design_controller).
     decay: "max" (the largest rate lambda*_box a common gain certifies, bisected to ``rtol`` relative, then
-        backed off to backoff * lambda*_box: default 0.9, 0.7 with dt, as design_controller) or a rate [1/s].
+        backed off to backoff * lambda*_box, and further (0.7, 0.5, 0.3) where a vertex's check cannot decide
+        the gain there, ``info["backoff"]["used"]``) or a rate [1/s].
         The bisection starts from ``first_guess`` [1/s], else the nominal's lambda*, else the least-damped
         vertex's open-loop rate.
     objective: "min_gain" (the smallest ||L||_F at the rate) or "deepest" (the deepest common gain).
@@ -357,8 +364,6 @@ def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain
         raise ValueError(f"robust_design: objective must be 'min_gain' or 'deepest', got {objective!r}")
     if dt is not None and not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a finite step > 0 [s] or None (got {dt!r})")
-    if backoff is None:
-        backoff = 0.9 if dt is None else 0.7
     if not (0 < backoff and 0 < margin and backoff + margin < 1):
         raise ValueError("robust_design needs 0 < backoff, 0 < margin and backoff + margin < 1")
     if u0 is None:
@@ -366,10 +371,12 @@ def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain
     u0 = np.zeros(m) if u0 is None else np.asarray(u0, float).reshape(m)
     vm = vertex_models(lin, box, rayleigh)
     if lyapunov is None:
-        # the member chosen for the least-damped vertex: the nominal's member can fail to be a
-        # Lyapunov function at all where the damping is halved (its c exceeds what D - c M > 0 allows)
-        lyap = choose_lyapunov(vm[box.least_damped()][1], W, dt=dt, closed_loop=True,
-                               V=np.hstack([Vv, Vd])).lyapunov
+        # the member chosen for the least-damped vertex: the nominal's member can fail to be a Lyapunov
+        # function at all where the damping is halved (its c exceeds what D - c M > 0 allows). (Maximising
+        # the smaller surrogate rate of the least- and most-damped corners certified less on the trunks.)
+        choice = search.choose_lyapunov(vm[box.least_damped()][1], W, dt=dt, closed_loop=True,
+                                        V=np.hstack([Vv, Vd]))
+        lyap, info_choice = choice.lyapunov, choice.as_dict()
     elif isinstance(lyapunov, str) and lyapunov == "nominal":
         if nominal is None or not nominal.certificate.lyapunov:
             raise ValueError("lyapunov='nominal' needs nominal= (a Controller with a Lyapunov member)")
@@ -385,6 +392,8 @@ def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain
             raise LMIInfeasible(f"robust_design: V is not positive definite at vertex {k} {factors}: {e}") from None
     conds = _vertex_conditions(models, W, lyap, dt)
     info = dict(box=box.as_dict(), vertices=len(vm), lyapunov=lyap.as_dict(), dt=dt, objective=objective)
+    if lyapunov is None:
+        info["lyapunov_choice"] = info_choice
     factorizations = 0
 
     history = []
@@ -416,43 +425,48 @@ def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain
     if lam_star <= 0:
         raise LMIInfeasible(f"robust_design: no common gain certifies a positive rate over the box with "
                             f"{lyap.describe()} (tested {[h['lam'] for h in history]}: {history[-1]['reason']})")
-    if decay == "max":
-        span = lam_star
-        lam_c = backoff * span
-    else:
+    if decay != "max":
         lam_c = float(decay)
         if not (np.isfinite(lam_c) and 0 <= lam_c < lam_star):
             raise LMIInfeasible(f"robust_design: decay {decay!r} is not certifiable over the box: any rate < "
                                 f"{lam_star:.6g} is")
-        span = hi - lam_c
-    delta = margin * span
-    lam_d = lam_c + delta
+    backoffs = [backoff] + ([b for b in FALLBACK_BACKOFFS if b < backoff] if decay == "max" else [])
     t2 = time.perf_counter()
-    rt = robust_test(models, W, lyap, lam_d, dt, conds)
-    factorizations += len(rt.tests)
-    if not rt.feasible:
-        raise LMIInfeasible(f"robust_design: the rate {lam_d:.6g} is not certifiable over the box: {rt.reason}")
-    _, L_deep, L_obj = _common_gain_sdp(rt.tests, objective)
-    L = L_obj if L_obj is not None else L_deep
-    info["time_design_s"] = time.perf_counter() - t2
-    t3 = time.perf_counter()
-    check = dict(decay=lam_c, margin=delta / 2, dt=dt, rayleigh=rayleigh, first_failure_stops=True)
-    cert = certify_robust(lin, proj, L, box, lyap, **check)
-    checks = len(cert.details["vertices"])
-    blend = 0.0
-    if not cert.verified and objective != "deepest":
-        # the objective's gain sits at the set's edge, where a vertex's margin can be below what its check's
-        # error bound resolves: move towards the deepest common gain until every vertex's check decides
-        for b in DEEPEN_BLENDS:
-            Lb = (1.0 - b) * L + b * L_deep
-            cert = certify_robust(lin, proj, Lb, box, lyap, **check)
-            checks += len(cert.details["vertices"])
-            if cert.verified:
-                L, blend = Lb, b
-                break
+    checks = 0
+    for bo in backoffs:
+        if decay == "max":
+            span = lam_star
+            lam_c = bo * span
+        else:
+            span = hi - lam_c
+        delta = margin * span
+        lam_d = lam_c + delta
+        rt = robust_test(models, W, lyap, lam_d, dt, conds)
+        factorizations += len(rt.tests)
+        if not rt.feasible:
+            raise LMIInfeasible(f"robust_design: the rate {lam_d:.6g} is not certifiable over the box: {rt.reason}")
+        _, L_deep, L_obj = _common_gain_sdp(rt.tests, objective)
+        L = L_obj if L_obj is not None else L_deep
+        check = dict(decay=lam_c, margin=delta / 2, dt=dt, rayleigh=rayleigh, first_failure_stops=True)
+        cert = certify_robust(lin, proj, L, box, lyap, **check)
+        checks += len(cert.details["vertices"])
+        blend = 0.0
+        if not cert.verified and objective != "deepest":
+            # the objective's gain sits at the set's edge, where a vertex's margin can be below what its check's
+            # error bound resolves: move towards the deepest common gain until every vertex's check decides
+            for b in DEEPEN_BLENDS:
+                Lb = (1.0 - b) * L + b * L_deep
+                cert = certify_robust(lin, proj, Lb, box, lyap, **check)
+                checks += len(cert.details["vertices"])
+                if cert.verified:
+                    L, blend = Lb, b
+                    break
+        if cert.verified:
+            break
+    info["backoff"] = dict(backoff=backoff, used=bo, margin=margin)
     factorizations += 2 * checks       # each vertex check: P > 0 and the decrease condition
     info["blend_towards_deepest"] = blend
-    info["time_certificate_s"] = time.perf_counter() - t3
+    info["time_design_and_certificate_s"] = time.perf_counter() - t2
     info["factorizations"] = factorizations
     info["time_s"] = time.perf_counter() - t0
     cert.details.update(max_decay=lam_star)
