@@ -151,6 +151,70 @@ def controller_kernels(scalar):
         c = wp.tid()
         out[c] = a[c] + b[c]
 
+    # ---- a batch of copies of one robot, with the single robot's bases (warpsoft.control.feedback.BatchStateFeedback)
+    @kernel()
+    def batch_reduced_state(
+        v: wp.array(dtype=vec3),
+        q: wp.array(dtype=vec3),
+        q_eq: wp.array(dtype=vec3),
+        h: scalar,
+        Wv: wp.array2d(dtype=scalar),
+        Wd: wp.array2d(dtype=scalar),
+        nodes: int,
+        chunk: int,
+        xi: wp.array2d(dtype=scalar),
+    ):
+        """xi[b, k] += robot b's partial dot product over one chunk of its DOFs (launch dims (B, r, chunks));
+        Wv, Wd are one robot's (3 nodes x r_v, 3 nodes x r_d), robot b's nodes are b * nodes + i."""
+        b, k, c = wp.tid()
+        n = Wv.shape[0]
+        r_v = Wv.shape[1]
+        start = c * chunk
+        end = wp.min(start + chunk, n)
+        base = b * nodes
+        s = scalar(0.0)
+        if k < r_v:
+            for i in range(start, end):
+                s += Wv[i, k] * v[base + i // 3][i % 3]
+        else:
+            kd = k - r_v
+            for i in range(start, end):
+                node = base + i // 3
+                a = i % 3
+                s += Wd[i, kd] * (q[node][a] + h * v[node][a] - q_eq[node][a])
+        wp.atomic_add(xi, b, k, s)
+
+    @kernel()
+    def batch_feedback_tensions(
+        xi: wp.array2d(dtype=scalar),
+        L: wp.array3d(dtype=scalar),
+        u0: wp.array(dtype=scalar),
+        u_min: wp.array(dtype=scalar),
+        u_max: wp.array(dtype=scalar),
+        u: wp.array(dtype=scalar),
+        saturated: wp.array(dtype=wp.int32),
+        saturated_count: wp.array(dtype=wp.int32),
+    ):
+        """u[b m + c] = clamp(u0[b m + c] + sum_k L[b, c, k] xi[b, k]) (launch dims (B, m))."""
+        b, c = wp.tid()
+        m = L.shape[1]
+        j = b * m + c
+        s = u0[j]
+        for k in range(L.shape[2]):
+            s += L[b, c, k] * xi[b, k]
+        sat = 0
+        if s < u_min[j]:
+            s = u_min[j]
+            sat = 1
+        if s > u_max[j]:
+            s = u_max[j]
+            sat = 1
+        u[j] = s
+        saturated[j] = sat
+        if sat != 0:
+            wp.atomic_add(saturated_count, j, 1)
+
     return dict(reduced_state=reduced_state, feedback_tensions=feedback_tensions,
                 scale_free_columns=scale_free_columns, gain_dot=gain_dot, woodbury_weights=woodbury_weights,
-                woodbury_update=woodbury_update, add_vectors=add_vectors)
+                woodbury_update=woodbury_update, add_vectors=add_vectors, batch_reduced_state=batch_reduced_state,
+                batch_feedback_tensions=batch_feedback_tensions)

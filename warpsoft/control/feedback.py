@@ -21,7 +21,6 @@ gains are safe in the loop that runs.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg as sla
 import warp as wp
 
 from warpsoft.kernels.feedback_law import controller_kernels
@@ -95,44 +94,9 @@ class StateFeedback:
         self.steps = 0
 
     @classmethod
-    def batched(cls, simulator, layout, gains, Wv, Wd, free_dofs, q_eq, u0, **kwargs):
-        """One feedback for a batch of copies of one robot (`ws.batch` of robots on one mesh, with their
-        own materials): robot k runs u_k = u0_k + L_k W^T (x_k - x_eq_k) with the bases Wv, Wd of one
-        robot (n x r_v, n x r_d over its free DOFs) and its own gain L_k (m x r, velocity columns first).
-
-        gains: B gains; q_eq: one (3N,) equilibrium for all or B of them; u0: (m,) or B of them.
-        The joined law is a block-diagonal gain on block-diagonal bases, ordered as the single
-        robot's (all velocity coordinates, then all displacement ones)."""
-        B = layout.size
-        gains = [np.asarray(L, dtype=np.float64) for L in gains]
-        if len(gains) != B:
-            raise ModelError(f"StateFeedback.batched: {len(gains)} gains for a batch of {B} robots")
-        Wv, Wd = np.asarray(Wv, dtype=np.float64), np.asarray(Wd, dtype=np.float64)
-        free = np.asarray(free_dofs, dtype=np.int64)
-        nodes = np.diff(layout.node_offsets)
-        if np.any(nodes != nodes[0]):
-            raise ModelError("StateFeedback.batched: the robots of the batch have different meshes; it needs "
-                             "copies of one robot (one basis for all)")
-        r_v = Wv.shape[1]
-        for k, L in enumerate(gains):
-            if L.shape != gains[0].shape or L.shape[1] != r_v + Wd.shape[1]:
-                raise ModelError(f"StateFeedback.batched: gain {k} has shape {L.shape}, expected "
-                                 f"{(gains[0].shape[0], r_v + Wd.shape[1])}")
-        n3 = 3 * int(nodes[0])
-        m = gains[0].shape[0]
-
-        def per_robot(a, size, name):     # one array for all robots, or B of them
-            if np.size(a) == size:
-                return [np.asarray(a, dtype=np.float64).ravel()] * B
-            parts = [np.asarray(x, dtype=np.float64).ravel() for x in a]
-            if len(parts) != B or any(x.size != size for x in parts):
-                raise ModelError(f"StateFeedback.batched: {name} must be one array of {size} values or {B} of them")
-            return parts
-        q_eqs, u0s = per_robot(q_eq, n3, "q_eq"), per_robot(u0, m, "u0")
-        L_b = np.hstack([sla.block_diag(*[L[:, :r_v] for L in gains]), sla.block_diag(*[L[:, r_v:] for L in gains])])
-        return cls(simulator, L_b, sla.block_diag(*[Wv] * B), sla.block_diag(*[Wd] * B),
-                   np.concatenate([free + k * n3 for k in range(B)]), np.concatenate(q_eqs), np.concatenate(u0s),
-                   **kwargs)
+    def batched(cls, simulator, layout, gains, Wv, Wd, free_dofs, q_eq, u0, *, u_min=-np.inf, u_max=np.inf):
+        """A :class:`BatchStateFeedback`: one causal feedback for a batch of copies of one robot."""
+        return BatchStateFeedback(simulator, layout, gains, Wv, Wd, free_dofs, q_eq, u0, u_min=u_min, u_max=u_max)
 
     # ------------------------------------------------------------ per step
     def evaluate(self, q, v, h, tensions):
@@ -254,3 +218,105 @@ class StateFeedback:
         x_d = np.asarray(q).ravel() - self.q_eq.numpy().astype(np.float64).ravel()
         u = self.u0_np + self.Gv @ x_v + self.Gd @ x_d
         return np.clip(u, self.u_min_np, self.u_max_np)
+
+
+class BatchStateFeedback(StateFeedback):
+    """The causal feedback of :class:`StateFeedback` for a batch of copies of one robot (`ws.batch` of
+    robots on one mesh, with their own materials): robot k runs u_k = clamp(u0_k + L_k W^T (x_k - x_eq_k))
+    with the bases Wv, Wd of one robot (n x r_v, n x r_d over its free DOFs) and its own gain L_k
+    (m x r, velocity columns first), zero-order hold as StateFeedback's default. The kernels run one
+    thread per (robot, coordinate, chunk of DOFs) and per (robot, cable): the bases are stored once, so
+    memory and work grow linearly with the batch (a block-diagonal StateFeedback would grow
+    quadratically).
+
+    gains: B gains; q_eq: one (3N,) equilibrium for all or B of them; u0: (m,) or B of them [N];
+    u_min, u_max: scalars or (m,) per cable [N], the same for every robot.
+    """
+
+    def __init__(self, simulator, layout, gains, Wv, Wd, free_dofs, q_eq, u0, *, u_min=-np.inf, u_max=np.inf):
+        model, robot = simulator.model, simulator.robot
+        B = layout.size
+        gains = [np.asarray(L, dtype=np.float64) for L in gains]
+        if len(gains) != B:
+            raise ModelError(f"StateFeedback.batched: {len(gains)} gains for a batch of {B} robots")
+        Wv, Wd = np.asarray(Wv, dtype=np.float64), np.asarray(Wd, dtype=np.float64)
+        free = np.asarray(free_dofs, dtype=np.int64)
+        nodes = np.diff(layout.node_offsets)
+        cables = np.diff(layout.cable_offsets)
+        if np.any(nodes != nodes[0]) or np.any(cables != cables[0]):
+            raise ModelError("StateFeedback.batched: the robots of the batch have different meshes or cables; it "
+                             "needs copies of one robot (one basis for all)")
+        N, m = int(nodes[0]), int(cables[0])
+        r_v, r_d = Wv.shape[1], Wd.shape[1]
+        for k, L in enumerate(gains):
+            if L.shape != (m, r_v + r_d):
+                raise ModelError(f"StateFeedback.batched: gain {k} has shape {L.shape}, expected {(m, r_v + r_d)} "
+                                 f"({m} cables, r = {r_v} + {r_d})")
+        if Wv.shape[0] != free.size or Wd.shape[0] != free.size:
+            raise ModelError(f"StateFeedback.batched: the bases must have {free.size} rows (one robot's free DOFs); "
+                             f"got {Wv.shape}, {Wd.shape}")
+        n3 = 3 * N
+        if not np.array_equal(np.concatenate([free + k * n3 for k in range(B)]), robot.free_dofs):
+            raise ModelError("StateFeedback.batched: the controller's free DOFs are not each robot's of the batch "
+                             "(other fixed nodes?)")
+
+        def per_robot(a, size, name):     # one array for all robots, or B of them
+            if np.size(a) == size:
+                return [np.asarray(a, dtype=np.float64).ravel()] * B
+            parts = [np.asarray(x, dtype=np.float64).ravel() for x in a]
+            if len(parts) != B or any(x.size != size for x in parts):
+                raise ModelError(f"StateFeedback.batched: {name} must be one array of {size} values or {B} of them")
+            return parts
+        q_eqs, u0s = per_robot(q_eq, n3, "q_eq"), per_robot(u0, m, "u0")
+        if simulator.pull_only:
+            u_min = np.maximum(u_min, 0.0)
+        self.sim, self.model, self.robot = simulator, model, robot
+        self.B, self.m, self.r_v, self.r_d, self.nodes = B, B * m, r_v, r_d, N
+        self.implicit = False
+        self.free = robot.free_dofs
+        self.gains = gains
+        Wv_full, Wd_full = np.zeros((n3, r_v)), np.zeros((n3, r_d))
+        Wv_full[free], Wd_full[free] = Wv, Wd
+        self._Wv_np, self._Wd_np = Wv_full, Wd_full
+        dev, S, npd = model.device, model.scalar, model.np_dtype
+        self.kernels = controller_kernels(S)
+        arr = lambda a: wp.array(np.ascontiguousarray(a, dtype=npd), dtype=S, device=dev)
+        self.Wv, self.Wd, self.Ld = arr(Wv_full), arr(Wd_full), arr(np.stack(gains))
+        bound = lambda b: np.tile(np.broadcast_to(np.asarray(b, dtype=np.float64), (m,)), B)
+        self.u_min_np, self.u_max_np = bound(u_min), bound(u_max)
+        self.u0_np = np.concatenate(u0s)
+        self.u0 = arr(self.u0_np)
+        self.u_min = arr(np.where(np.isfinite(self.u_min_np), self.u_min_np, -1e30))
+        self.u_max = arr(np.where(np.isfinite(self.u_max_np), self.u_max_np, 1e30))
+        self._q_eq_np = np.concatenate(q_eqs)
+        self.q_eq = wp.array(self._q_eq_np.astype(npd).reshape(-1, 3), dtype=model.vec3, device=dev)
+        self.xi = wp.zeros((B, r_v + r_d), dtype=S, device=dev)
+        self.saturated = wp.zeros(B * m, dtype=wp.int32, device=dev)
+        self.saturated_count = wp.zeros(B * m, dtype=wp.int32, device=dev)
+        self.chunk = 256
+        self.chunks = (n3 + self.chunk - 1) // self.chunk
+        self._u_applied = None
+        self._u_applied_device = False
+        self._device = None
+        self.steps = 0
+
+    def evaluate(self, q, v, h, tensions):
+        """Launch the kernels: robot b's tensions <- clamp(u0_b + L_b W^T (v_b, q_b + h v_b - q_eq_b))."""
+        k, dev = self.kernels, self.model.device
+        self.xi.zero_()
+        wp.launch(k["batch_reduced_state"], (self.B, self.r_v + self.r_d, self.chunks), device=dev, inputs=[
+            v, q, self.q_eq, self.model.scalar(h), self.Wv, self.Wd, self.nodes, self.chunk, self.xi])
+        wp.launch(k["batch_feedback_tensions"], (self.B, self.m // self.B), device=dev, inputs=[
+            self.xi, self.Ld, self.u0, self.u_min, self.u_max, tensions, self.saturated, self.saturated_count])
+
+    def implicit_solve(self, solver, h, device_side=False):
+        raise ModelError("BatchStateFeedback is the causal (sampled) feedback only")
+
+    def reference_tensions(self, q, v):
+        """NumPy evaluation of the same law at (q, v) (B N, 3) [m, m/s] (h = 0), for checks."""
+        n3 = 3 * self.nodes
+        x_v = np.asarray(v, dtype=np.float64).reshape(self.B, n3)
+        x_d = np.asarray(q, dtype=np.float64).reshape(self.B, n3) - self._q_eq_np.reshape(self.B, n3)
+        u = np.concatenate([L @ np.concatenate([self._Wv_np.T @ x_v[b], self._Wd_np.T @ x_d[b]])
+                            for b, L in enumerate(self.gains)])
+        return np.clip(self.u0_np + u, self.u_min_np, self.u_max_np)
