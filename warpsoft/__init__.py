@@ -31,6 +31,7 @@ from warpsoft.sim.cable import Cable
 from warpsoft.sim.material import Material
 from warpsoft.sim.points import EmbeddedPoints, embed_points
 from warpsoft.sim.robot import SoftRobot
+from warpsoft.sim.sensors import CableLength, Marker
 from warpsoft.sim.simulator import Simulator
 from warpsoft.sim.trajectory import Trajectory
 from warpsoft.sweep import sweep
@@ -41,6 +42,8 @@ __all__ = [
     # the robot and its simulation
     "TetMesh", "Material", "Cable", "SoftRobot", "Simulator", "Trajectory", "batch", "trunk_robot",
     "softrobots_trunk", "sweep",
+    # sensors (markers, cable encoders)
+    "Marker", "CableLength",
     # linearisation, reduction, control
     "Equilibrium", "LinearModel", "Snapshots", "collect_snapshots", "Projection", "ReducedModel", "pod", "modal",
     "sobt", "design_controller", "Controller", "Certificate", "StateFeedback", "choose_eps", "lqr_gain",

@@ -271,6 +271,9 @@ class LinearModel:
         num_nodes: N (default len(q0) / 3).
         output_nodes: node indices whose displacements form the output
             (see :meth:`position_output`); exclusive with ``C``.
+        y0: (p,) the outputs at the equilibrium [their units], so the output is y0 + C x to first
+            order (a robot's sensors: `warpsoft.sim.sensors`); None (default) for displacement outputs.
+        output_names: one name per row of C (e.g. "tip.x", "cable_1.length"), or None.
         info: free-form metadata (JSON-serialisable values survive :meth:`save`).
 
     All matrices are stored as float64 CSR. Sparse or dense inputs are accepted.
@@ -279,7 +282,7 @@ class LinearModel:
     """
 
     def __init__(self, M, K, D, H, free_dofs, q0, u0, C=None, *, num_nodes=None, output_nodes=None,
-                 info=None):
+                 y0=None, output_names=None, info=None):
         M = _as_csr("M", M)
         if M.shape[0] != M.shape[1]:
             raise ModelError(f"M must be square (n x n), got shape {M.shape}")
@@ -344,6 +347,24 @@ class LinearModel:
         else:
             self.C = sp.hstack([sp.csr_matrix((n, n)), sp.identity(n, format="csr")], format="csr")
             self.output_dofs = free.copy()
+        p = self.C.shape[0]
+        self.y0 = None
+        if y0 is not None:
+            self.y0 = np.asarray(y0, dtype=np.float64).reshape(-1)
+            if self.y0.size != p:
+                raise ModelError(f"y0 must give the outputs at the equilibrium, one per row of C ({p}); got "
+                                 f"{self.y0.size} value(s)")
+            if not np.all(np.isfinite(self.y0)):
+                raise ModelError("y0 has non-finite entries")
+        self.output_names = None
+        if output_names is not None:
+            names = [str(s) for s in output_names]
+            if len(names) != p:
+                raise ModelError(f"output_names must give one name per row of C ({p}); got {len(names)}")
+            if len(set(names)) != p:
+                raise ModelError(f"output_names must be unique; {sorted({s for s in names if names.count(s) > 1})} "
+                                 "repeat")
+            self.output_names = names
 
         self.info = dict(info) if info else {}
         for name in ("M", "K", "D"):
@@ -378,7 +399,10 @@ class LinearModel:
 
     @property
     def output_offset(self):
-        """q0 at the output DOFs (so y + output_offset is the position [m]), or None for a custom C."""
+        """What y = C x is a deviation from: ``y0`` when set (sensor outputs), else q0 at the output
+        DOFs (so y + output_offset is the position [m]), or None for a custom C."""
+        if self.y0 is not None:
+            return self.y0
         return None if self.output_dofs is None else self.q0[self.output_dofs]
 
     def __repr__(self):
@@ -654,6 +678,10 @@ class LinearModel:
         arrays["has_output_nodes"] = np.array(self.output_nodes is not None)
         arrays["output_dofs"] = (np.array([], dtype=np.int64) if self.output_dofs is None else self.output_dofs)
         arrays["has_output_dofs"] = np.array(self.output_dofs is not None)
+        arrays["y0"] = np.zeros(0) if self.y0 is None else self.y0
+        arrays["has_y0"] = np.array(self.y0 is not None)
+        arrays["output_names"] = np.array([] if self.output_names is None else self.output_names, dtype=str)
+        arrays["has_output_names"] = np.array(self.output_names is not None)
         arrays["info_json"] = np.array(json.dumps(self.info, default=_json_default))
         np.savez(path, **arrays)
         return path
@@ -683,10 +711,14 @@ class LinearModel:
                 raise f.fail("part 'info_json'", f"is not JSON ({exc})") from None
             if not isinstance(info, dict):
                 raise f.fail("part 'info_json'", f"holds a {type(info).__name__}, not a JSON object")
+            # y0 and the output names (sensor outputs) are optional: files written before them lack them
+            y0 = f.array("y0", kind="float", ndim=1) if "has_y0" in f and f.scalar("has_y0", "bool") else None
+            names = (f.array("output_names", kind="str", ndim=1).tolist()
+                     if "has_output_names" in f and f.scalar("has_output_names", "bool") else None)
             try:
                 lin = cls(mats["M"], mats["K"], mats["D"], mats["H"], f.array("free_dofs", kind="int", ndim=1),
                           f.array("q0", kind="float"), f.array("u0", kind="float"), C=mats["C"],
-                          num_nodes=f.scalar("num_nodes"), info=info)
+                          num_nodes=f.scalar("num_nodes"), y0=y0, output_names=names, info=info)
             except ModelError as exc:
                 raise f.fail("content", f"is inconsistent ({exc})") from None
             if f.scalar("has_output_nodes", "bool"):
@@ -699,7 +731,9 @@ class LinearModel:
         """Write the model for MATLAB (scipy.io.savemat, MATLAB 5 format; M, K, D, H, C as sparse).
 
         Variables: M, K, D, H, C, q0, u0, num_nodes, free_dofs (0-based, as in
-        Python) and free_dofs_1based (MATLAB indexing). Returns the path written.
+        Python) and free_dofs_1based (MATLAB indexing); with sensor outputs also y0 (p x 1, the
+        outputs at the equilibrium: y = y0 + C x) and output_names (a p x 1 cell array of strings).
+        Returns the path written.
         """
         from scipy.io import savemat
 
@@ -714,6 +748,12 @@ class LinearModel:
                     description="x = (v, d); dx/dt = [-M\\D, -M\\K; I, 0] x + [M\\H'; 0] u; y = C x")
         if self.output_nodes is not None:
             data["output_nodes"] = self.output_nodes.reshape(-1, 1).astype(np.float64)
+        if self.y0 is not None:
+            data["y0"] = self.y0.reshape(-1, 1)
+        if self.output_names is not None:
+            cell = np.empty((len(self.output_names), 1), dtype=object)  # object arrays are written as cells
+            cell[:, 0] = self.output_names
+            data["output_names"] = cell
         savemat(path, data, do_compression=True)
         return path
 

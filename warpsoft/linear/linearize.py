@@ -10,6 +10,9 @@ with, over the free DOFs (node-major, 3 * node + axis):
         SPD corotated stiffness that the time step uses (a batch of robots of
         different coefficients: diag(a) M + diag(b) K_co, each DOF its robot's);
     H = -dl/dq at q0 (m x n; the force is H^T u).
+The output y = y0 + C x: with sensors on the robot (`warpsoft.sim.sensors`) their stacked rows
+(C = d(readings)/dx at (q0, 0), y0 the readings there); without, C selects the displacements of
+the output nodes (y0 None).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ from warpsoft.sim import forces as fem
 from warpsoft.linear.equilibrium import Equilibrium, total_tangent
 from warpsoft.errors import ModelError
 from warpsoft.linear.linear_model import LinearModel
+from warpsoft.sim.sensors import linearize_sensors, output_names
 
 
 def default_output_nodes(robot) -> np.ndarray:
@@ -36,7 +40,9 @@ def linearize(robot, u0=None, *, equilibrium: Equilibrium | None = None, output_
         u0: (m,) tensions at the equilibrium (default zero).
         equilibrium: a solved `Equilibrium` to reuse (its u0 must match).
         output_nodes: nodes whose displacements form the output y = C x
-            (default: the node farthest from the fixed region).
+            (default: the node farthest from the fixed region). A robot with sensors has their
+            outputs instead: C (p x 2n) their linearisation, `lin.y0` their readings at the
+            equilibrium, `lin.output_names` one name per row; output_nodes is then refused.
         **equilibrium_options: passed to `robot.equilibrium`.
     Returns a `LinearModel` (M, K, D, H as scipy CSR over the free DOFs).
     """
@@ -72,7 +78,16 @@ def linearize(robot, u0=None, *, equilibrium: Equilibrium | None = None, output_
                     rayleigh_stiffness_per_robot=np.asarray(layout.rayleigh_stiffness).tolist(),
                     batch_node_offsets=np.asarray(layout.node_offsets).tolist())
     H = sp.csr_matrix(robot.actuation_matrix(q0)[:, free])
+    info.update(cable_names=[c.name for c in robot.cables], robot_fingerprint=robot.fingerprint())
+    if robot.sensors:
+        if output_nodes is not None:
+            raise ModelError(f"linearize: the robot's sensors {[s.name for s in robot.sensors]} define the outputs "
+                             "(C); output_nodes would replace them: drop output_nodes (lin.position_output(nodes) "
+                             "gives the displacement rows of any nodes)")
+        C, y0 = linearize_sensors(robot.sensors, q0, free)
+        info.update(sensors=[s.describe() for s in robot.sensors], sensor_signature=robot.sensor_signature())
+        return LinearModel(M, K, D, H, free, q0, u0, C, num_nodes=robot.num_nodes, y0=y0,
+                           output_names=output_names(robot.sensors), info=info)
     if output_nodes is None:
         output_nodes = default_output_nodes(robot)
-    info.update(cable_names=[c.name for c in robot.cables], robot_fingerprint=robot.fingerprint())
     return LinearModel(M, K, D, H, free, q0, u0, num_nodes=robot.num_nodes, output_nodes=output_nodes, info=info)

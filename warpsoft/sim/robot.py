@@ -1,5 +1,5 @@
 """`SoftRobot`: the builder of a soft robot (mesh, material, mass, damping,
-gravity, fixed nodes, cables). It is mutable until a simulator, an equilibrium
+gravity, fixed nodes, cables, sensors). It is mutable until a simulator, an equilibrium
 or a linearisation uses it; then it is frozen and `model()` builds the
 immutable device-side `Model`. SI units throughout (m, kg, s, N, Pa).
 """
@@ -13,6 +13,7 @@ import numpy as np
 from warpsoft.sim.cable import Cable, actuation_matrix, embed_cable
 from warpsoft.errors import ModelError
 from warpsoft.sim.material import Material
+from warpsoft.sim.sensors import CableLength, Marker, Sensor, sensor_signature
 
 log = logging.getLogger("warpsoft")
 
@@ -88,6 +89,7 @@ class SoftRobot:
         self.volumes = mesh.volumes()
         self.fixed_mask = np.zeros(mesh.num_nodes, dtype=bool)
         self.cables: list[Cable] = []
+        self.sensors: list[Sensor] = []  # bound sensors, in the order added (warpsoft.sim.sensors)
         self.report: list[str] = list(getattr(mesh, "report", []))
         self._frozen = False
         self._host = None
@@ -182,6 +184,39 @@ class SoftRobot:
         self.cables.append(cab)
         self.report.extend(cab.report)
         return len(self.cables) - 1
+
+    def add_sensor(self, sensor: Sensor) -> Sensor:
+        """Add a sensor (`Marker`, `CableLength` of warpsoft.sim.sensors): a marker's point is
+        embedded in the mesh, a cable sensor's cable resolved by name. Names are unique among the
+        robot's sensors. Returns the bound sensor (the one kept in `robot.sensors`, whose outputs
+        follow those of the sensors added before it)."""
+        self._check_mutable("add_sensor")
+        if not isinstance(sensor, Sensor):
+            raise ModelError(f"add_sensor: expected a sensor (warpsoft.Marker or warpsoft.CableLength); got "
+                             f"{type(sensor).__name__}")
+        taken = [s.name for s in self.sensors]
+        if sensor.name in taken:
+            raise ModelError(f"add_sensor: the robot already has a sensor named {sensor.name!r} (its sensors are "
+                             f"{taken}); give each sensor its own name")
+        bound = sensor.bind(self)
+        self.sensors.append(bound)
+        if isinstance(bound, Marker):
+            self.report.extend(f"marker {bound.name!r}: {r}" for r in bound.embedding.report)
+        return bound
+
+    def add_marker(self, name, point, *, measure_velocity=False, noise_std=0.0, velocity_noise_std=0.0,
+                   tolerance=None) -> Marker:
+        """Add a marker: the point `point` (3,) of the body [m, rest shape] reading its position [m]
+        (and with `measure_velocity` its velocity [m/s]), with Gaussian noise of `noise_std` [m]
+        (`velocity_noise_std` [m/s]) in simulation. A point farther than `tolerance` [m] (default the
+        local element size) outside the body is refused. See `warpsoft.sim.sensors.Marker`."""
+        return self.add_sensor(Marker(name, point, measure_velocity, noise_std, tolerance,
+                                      velocity_noise_std=velocity_noise_std))
+
+    def add_cable_sensor(self, name, cable_name, *, noise_std=0.0) -> CableLength:
+        """Add the encoder of the cable named `cable_name`: it reads the cable's length l(q) [m],
+        with Gaussian noise of `noise_std` [m] in simulation. See `warpsoft.sim.sensors.CableLength`."""
+        return self.add_sensor(CableLength(name, cable_name, noise_std))
 
     # --------------------------------------------------------------- properties
     @property
@@ -355,7 +390,8 @@ class SoftRobot:
         element, Rayleigh coefficients (one pair, or a batch's per-robot pairs where they differ),
         gravity, node masses, fixed nodes and the cables' force directions at rest. A controller
         records its design robot's, and a simulator of a robot with another fingerprint refuses it
-        unless told (`Controller.feedback_for(allow_mismatch=True)`)."""
+        unless told (`Controller.feedback_for(allow_mismatch=True)`). The sensors are not part of
+        it (a state feedback does not depend on them): see `sensor_signature`."""
         import hashlib
 
         h = hashlib.sha256()
@@ -368,6 +404,13 @@ class SoftRobot:
             h.update(str(a.shape).encode())
             h.update(np.ascontiguousarray(a, dtype=np.float64 if a.dtype.kind == "f" else np.int64).tobytes())
         return h.hexdigest()[:16]
+
+    def sensor_signature(self) -> str:
+        """A short hash of the robot's sensors: kinds, names, outputs (their order) and where each is
+        attached (a marker's nodes and weights, a cable sensor's cable); not their noise. A linear
+        model records it (`lin.info["sensor_signature"]`), so code built on its outputs (an observer)
+        can tell a robot with other sensors."""
+        return sensor_signature(self.sensors)
 
     def check_tensions(self, u, where="tensions") -> np.ndarray:
         """Validate a tension vector: (m,) finite [N]."""

@@ -12,6 +12,7 @@ import warp as wp
 from warpsoft.errors import InvertedElementsError, ModelError, SimulationError
 from warpsoft.kernels.inversion import inversion_kernels
 from warpsoft.solvers.implicit_euler import ImplicitEuler
+from warpsoft.sim import sensors as _sensors
 from warpsoft.sim.trajectory import Trajectory
 
 log = logging.getLogger("warpsoft")
@@ -45,18 +46,34 @@ class Simulator:
             or "warn" once per run and go on. Each step counts them with a per-tetrahedron kernel
             (checked every step on the cpu device, at each recorded sample on CUDA); a
             trajectory holds the count per sample (`inverted_elements`).
+        sensor_seed: the seed (an integer >= 0) of the sensors' Gaussian noise (the robot's
+            `sensors`, warpsoft.sim.sensors): the noise of the reading at step k is drawn from
+            numpy.random.default_rng((sensor_seed, k)), so the same seed gives the same noisy readings,
+            whichever code reads them (`measure`, the trajectory's `measurements`).
+
+    Sensors: a trajectory records the robot's sensor outputs at each sample (`outputs`, noise-free,
+    and `measurements` with noise when a sensor has noise_std > 0), computed on the host from the
+    recorded states; `measure()` reads them at the current state (for a controller that reads its
+    sensors, e.g. an observer in a tensions callback).
     """
 
     def __init__(self, robot, dt=0.01, device="cpu", dtype="float64", *, linear_solver="auto", newton_iterations=1,
                  max_speed=1.0e3, assembly=None, pull_only=False, initial_positions=None, initial_velocities=None,
-                 graph=None, on_inversion="raise"):
+                 graph=None, on_inversion="raise", sensor_seed=0):
         if not (np.isfinite(dt) and dt > 0):
             raise ModelError(f"Simulator: dt must be a positive time step in seconds; got {dt!r}")
         if on_inversion not in ("raise", "warn"):
             raise ModelError(f"Simulator: on_inversion must be 'raise' or 'warn'; got {on_inversion!r}")
         self.on_inversion = on_inversion
+        from warpsoft.sim.robot import _is_integer
+
+        if not _is_integer(sensor_seed) or int(sensor_seed) < 0:
+            raise ModelError(f"Simulator: sensor_seed must be an integer >= 0 (the seed of the sensors' noise); got "
+                             f"{sensor_seed!r}")
+        self.sensor_seed = int(sensor_seed)
         _check_options(device, dtype, newton_iterations, max_speed)
         self.robot = robot.freeze()
+        self.sensors = tuple(robot.sensors)  # frozen with the robot
         self.dt = float(dt)
         self.pull_only = bool(pull_only)
         self.model = robot.model(device, dtype)
@@ -147,6 +164,25 @@ class Simulator:
 
     def velocities(self) -> np.ndarray:
         return self.state.v.numpy().astype(np.float64)
+
+    # ---------------------------------------------------------------- sensors
+    @property
+    def output_names(self) -> list:
+        """The names of the sensor outputs, one per entry of `measure()` (e.g. "tip.x", "top.length")."""
+        return _sensors.output_names(self.sensors)
+
+    def measure(self, noisy=True) -> np.ndarray:
+        """(p,) the robot's sensors read at the current state, in SI units (m, m/s), ordered as
+        `output_names`: with `noisy` plus the Gaussian noise of each sensor's noise_std, the draw of
+        the current step (`sensor_seed`, `steps`), the same the trajectory records for this step (so
+        calling it twice in one step gives the same reading). Reads the state from the device."""
+        if not self.sensors:
+            raise ModelError("Simulator.measure: the robot has no sensors; add them before building the simulator "
+                             "(robot.add_marker(...), robot.add_cable_sensor(...))")
+        y = _sensors.measure_all(self.sensors, self.positions(), self.velocities())
+        if noisy:
+            y = y + _sensors.reading_noise(self.sensors, self.sensor_seed, [self.steps])[0]
+        return y
 
     # ------------------------------------------------------------------ steps
     def _tension_source(self, tensions):
@@ -305,7 +341,7 @@ class Simulator:
             self.reset()
         fn, feedback = self._tension_source(tensions)
         m = self.robot.num_cables
-        times, qs, vs, us, inv = [], [], [], [], []
+        times, qs, vs, us, inv, sample_steps = [], [], [], [], [], []
         counts = dict(negative_tension_steps=0, clamped_steps=0)
         self._inv_run = wp.zeros(n_steps, dtype=wp.int32, device=self.model.device)
         self._inv_slot = 0
@@ -326,6 +362,7 @@ class Simulator:
             vs.append(self.velocities())
             us.append(np.asarray(u, dtype=np.float64).copy())
             inv.append(n_inverted)
+            sample_steps.append(self.steps)
 
         def inverted_since_last():
             """Max count over the steps since the last sample (reads the counts back: a sync on CUDA)."""
@@ -388,11 +425,19 @@ class Simulator:
             info.update(feedback.counters())
         rb = self.robot
         cable_paths = [np.stack([cab.positions(q) for q in qs]) for cab in rb.cables]
-        return Trajectory(times=np.array(times), positions=np.stack(qs), velocities=np.stack(vs),
+        Q, V = np.stack(qs), np.stack(vs)
+        outputs = _sensors.measure_samples(self.sensors, Q, V)
+        measurements = None
+        if np.any(_sensors.noise_std(self.sensors) > 0):
+            measurements = outputs + _sensors.reading_noise(self.sensors, self.sensor_seed, sample_steps)
+            info["sensor_seed"] = self.sensor_seed
+        return Trajectory(times=np.array(times), positions=Q, velocities=V,
                           tensions=np.stack(us).reshape(len(times), m), surface=rb.mesh.surface_triangles(),
                           fixed_nodes=rb.fixed_nodes, cable_paths=cable_paths,
                           cable_names=[c.name for c in rb.cables], dt=self.dt, info=info,
-                          inverted_elements=np.array(inv, dtype=np.int64))
+                          inverted_elements=np.array(inv, dtype=np.int64), outputs=outputs,
+                          output_names=self.output_names, output_units=_sensors.output_units(self.sensors),
+                          measurements=measurements, sample_steps=np.array(sample_steps, dtype=np.int64))
 
     def _check_run_options(self, duration, record_every) -> int:
         """The number of steps of `run(duration, record_every=...)`, or ModelError (before any work)."""

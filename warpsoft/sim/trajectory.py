@@ -33,6 +33,15 @@ class Trajectory:
         inverted_elements: (T,) the number of inverted tetrahedra (det F <= 0) at
             each sample, the largest over the steps since the previous sample
             (all zero for a valid run; default zeros).
+        outputs: (T, p) the robot's sensor outputs at each sample, noise-free, in SI units
+            (m for positions and cable lengths, m/s for velocities; `warpsoft.sim.sensors`);
+            (T, 0) without sensors.
+        output_names: one name per column of `outputs` (e.g. "tip.x", "top.length").
+        output_units: one unit per column ("m", "m/s").
+        measurements: (T, p) the noisy readings, outputs + Gaussian noise of each sensor's
+            noise_std, or None when no sensor has noise.
+        sample_steps: (T,) the simulator's step number at each sample (the noise of a reading
+            depends on it and the simulator's sensor_seed), or None.
     """
 
     times: np.ndarray
@@ -46,6 +55,11 @@ class Trajectory:
     dt: float = 0.0
     info: dict = field(default_factory=dict)
     inverted_elements: np.ndarray | None = None
+    outputs: np.ndarray | None = None
+    output_names: list = field(default_factory=list)
+    output_units: list = field(default_factory=list)
+    measurements: np.ndarray | None = None
+    sample_steps: np.ndarray | None = None
 
     def __post_init__(self):
         self.times = np.asarray(self.times, dtype=np.float64)
@@ -70,6 +84,25 @@ class Trajectory:
         if self.inverted_elements.shape != (T,):
             raise ValueError(f"Trajectory.inverted_elements must have one count per sample ({T},); got "
                              f"{self.inverted_elements.shape}")
+        self.output_names = [str(s) for s in self.output_names]
+        self.output_units = [str(s) for s in self.output_units]
+        p = len(self.output_names)
+        self.outputs = np.zeros((T, 0)) if self.outputs is None else np.asarray(self.outputs, dtype=np.float64)
+        if self.outputs.shape != (T, p):
+            raise ValueError(f"Trajectory.outputs must have shape (T, p) = ({T}, {p}), one column per output name; "
+                             f"got {self.outputs.shape}")
+        if self.output_units and len(self.output_units) != p:
+            raise ValueError(f"Trajectory.output_units must give one unit per output ({p}); got {len(self.output_units)}")
+        if self.measurements is not None:
+            self.measurements = np.asarray(self.measurements, dtype=np.float64)
+            if self.measurements.shape != (T, p):
+                raise ValueError(f"Trajectory.measurements must have the shape of outputs ({T}, {p}); got "
+                                 f"{self.measurements.shape}")
+        if self.sample_steps is not None:
+            self.sample_steps = np.asarray(self.sample_steps, dtype=np.int64).reshape(-1)
+            if self.sample_steps.shape != (T,):
+                raise ValueError(f"Trajectory.sample_steps must have one step number per sample ({T},); got "
+                                 f"{self.sample_steps.shape}")
 
     @property
     def num_frames(self) -> int:
@@ -92,7 +125,13 @@ class Trajectory:
             tensions=self.tensions, surface=self.surface, fixed_nodes=self.fixed_nodes,
             dt=np.array(self.dt), info=np.array(json.dumps(self.info, default=str)),
             cable_names=np.array(self.cable_names, dtype=str), inverted_elements=self.inverted_elements,
+            outputs=self.outputs, output_names=np.array(self.output_names, dtype=str),
+            output_units=np.array(self.output_units, dtype=str),
         )
+        if self.measurements is not None:
+            arrays["measurements"] = self.measurements
+        if self.sample_steps is not None:
+            arrays["sample_steps"] = self.sample_steps
         for i, p in enumerate(self.cable_paths):
             arrays[f"cable_path_{i}"] = p
         np.savez_compressed(path, **arrays)
@@ -110,4 +149,10 @@ class Trajectory:
                 cable_names=[str(s) for s in z["cable_names"]], dt=float(z["dt"]),
                 info=json.loads(str(z["info"])),
                 inverted_elements=z["inverted_elements"] if "inverted_elements" in z.files else None,
+                # the sensor parts are absent from files written before sensors
+                outputs=z["outputs"] if "outputs" in z.files else None,
+                output_names=[str(s) for s in z["output_names"]] if "output_names" in z.files else [],
+                output_units=[str(s) for s in z["output_units"]] if "output_units" in z.files else [],
+                measurements=z["measurements"] if "measurements" in z.files else None,
+                sample_steps=z["sample_steps"] if "sample_steps" in z.files else None,
             )
