@@ -14,6 +14,7 @@ from warpsoft import io, mesh, solvers
 from warpsoft.control.design import Certificate, Controller, choose_eps, design_controller, lqr_gain, open_loop_decay
 from warpsoft.control.feedback import StateFeedback
 from warpsoft.control.inverse_statics import InverseStaticsResult, inverse_statics
+from warpsoft.control.region import Region, certified_region
 from warpsoft.control.robust import ParameterBox, certify_robust, robust_design
 from warpsoft.errors import (CertificateFailed, ConvergenceError, FileFormatError, InvalidEps,
                              InvertedElementsError, LMIInfeasible, MeshError, MissingFolderError, ModelError,
@@ -48,6 +49,7 @@ __all__ = [
     "Equilibrium", "LinearModel", "Snapshots", "collect_snapshots", "Projection", "ReducedModel", "pod", "modal",
     "sobt", "design_controller", "Controller", "Certificate", "StateFeedback", "choose_eps", "lqr_gain",
     "open_loop_decay", "ParameterBox", "robust_design", "certify_robust",
+    "Region", "certified_region",
     # inverse statics, points of the body (effectors, markers)
     "inverse_statics", "InverseStaticsResult", "EmbeddedPoints", "embed_points",
     # subpackages and output modules
