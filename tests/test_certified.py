@@ -206,3 +206,22 @@ def test_the_energy_design_has_no_sampled_version(beam):
         design_controller(lin, proj, lyapunov="energy", dt=H_STEP)
     with pytest.raises(LMIInfeasible):
         sampled.sampled_condition(lin, Lyapunov.energy(), H_STEP, proj.W)
+
+
+def test_cli_design_dt_certifies_the_sampled_loop(small, tmp_path, capsys):
+    """`warpsoft design model.npz proj.npz -o c.npz --dt 0.01`: a controller certified for the sampled
+    loop at that dt, refused by a simulator at another dt."""
+    from warpsoft import cli
+    from warpsoft.control.design import Controller, check_sampling
+
+    robot, lin, proj, _ = small
+    lin.save(tmp_path / "model.npz")
+    ws.Projection(proj.Vv, proj.Vd, proj.Wv, proj.Wd).save(tmp_path / "proj.npz")
+    out = tmp_path / "ctrl.npz"
+    cli.main(["design", str(tmp_path / "model.npz"), str(tmp_path / "proj.npz"), "-o", str(out), "--dt", "0.01"])
+    assert "sampled" in capsys.readouterr().out
+    ctrl = Controller.load(out, lin=lin)
+    assert ctrl.certificate.dt == pytest.approx(0.01) and ctrl.certificate.verified
+    check_sampling(ctrl, 0.01)
+    with pytest.raises(ModelError, match="dt = 0.01 s"):
+        check_sampling(ctrl, 0.005)
