@@ -354,7 +354,8 @@ def robust_design(lin, proj, box, *, dt=None, lyapunov=None, objective="min_gain
     nominal: optionally the nominal design (a :class:`Controller`): its lambda* is the first upper guess of
         the bisection (an upper bound when the member is the same: the box contains the nominal model).
     Returns a :class:`Controller` whose certificate (kind "robust ...") names the box, the rate and
-    each vertex's independent verdict; ``info["robust"]`` has the bisection record and timings.
+    each vertex's independent verdict; ``info`` has the bisection record (``max_decay``), the backoff used,
+    the member's choice, the factorisations counted and the timings.
     """
     t0 = time.perf_counter()
     Vv, Vd, Wv, Wd = _proj_parts(proj)
