@@ -8,7 +8,8 @@ gain and the robust gain. The robots run as batches (`ws.batch`: one block-diago
 task of --batch robots) on Dask workers (`ws.sweep`; a LocalCluster on this machine by default).
 
 Outputs in --out: metrics.json (the designs, their certificates and one row per robot and gain),
-robots.csv (the sweep's table), settling.png (the settle-time distributions). Settling is measured
+robots.csv (the sweep's table), settling.png (the settle-time distributions), designs.npz (the gains,
+bases and start, for scripts/bench_monte_carlo.py). Settling is measured
 against each robot's own final state (a robot whose material differs from the nominal settles
 somewhere slightly different: the controller regulates to the nominal equilibrium): the last time
 the displacement from it leaves 2% of the initial one; a robot has converged when it stayed inside
@@ -149,6 +150,10 @@ def main(argv=None):
     u_pull = np.zeros(robot.num_cables)
     u_pull[0] = args.release_tension
     q_start = robot.equilibrium(u_pull, guess=lin.q0.reshape(-1, 3)).positions
+    # the designs, for scripts/bench_monte_carlo.py (the batched Monte Carlo on a GPU runs no design)
+    np.savez(out / "designs.npz", L=robust.L, L_nominal=nominal.L, Wv=robust.Wv, Wd=robust.Wd, free=lin.free_dofs,
+             q_eq=lin.q0, q_start=q_start, dt=args.dt, rate=robust.certificate.rate,
+             verified=robust.certificate.verified)
     n_in = args.n - args.outside
     samples = box.sample(n_in, seed=args.seed)
     # outside: a box twice as wide about the same centre, kept only where the sample is outside the box
