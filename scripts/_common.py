@@ -8,7 +8,8 @@ from their own folder, and never each other).
 - parsers of the scripts' option specs into solver objects: `guess_spec`, `gemm_specs`,
   `blas_specs`;
 - scipy references of the preconditioner studies: `cg_iterations`, `nodal_rotations`;
-- the certificates' studies: `modal_projection` (a modal basis) and `FactorCounter`.
+- the certificates' studies: `modal_projection` (a modal basis) and `FactorCounter`;
+- the GPU floors: `copy_bandwidth` (a device-to-device copy) and `cg_iteration_bytes`.
 """
 from __future__ import annotations
 
@@ -181,3 +182,33 @@ class FactorCounter:
 
     def __exit__(self, *exc):
         inertia._ldl_sparse = self._orig
+
+
+def copy_bandwidth(device, nbytes=1 << 28):
+    """Device-to-device copy bandwidth [B/s], counting bytes read plus bytes written."""
+    a = wp.zeros(nbytes // 4, dtype=wp.float32, device=device)
+    b = wp.zeros_like(a)
+    wp.copy(b, a)
+    wp.synchronize_device(device)
+    ts = []
+    for _ in range(10):
+        t = time.perf_counter()
+        wp.copy(b, a)
+        wp.synchronize_device(device)
+        ts.append(time.perf_counter() - t)
+    return 2 * nbytes / float(np.median(ts))
+
+
+def cg_iteration_bytes(solver):
+    """Bytes one CG iteration must move at least: BSR values + columns, the gathered x, ~6 vector
+    passes, and the stored dense inverse (the rotated rest inverse) or coarse space (two-level)
+    once, shared by a batch."""
+    model = solver.model
+    s = 8 if model.dtype == "float64" else 4
+    n3 = 3 * model.num_nodes
+    bsr = model.nnzb * (9 * s + 4) + model.nnzb * 3 * s + n3 * s + 6 * 2 * n3 * s
+    pre = solver.preconditioner
+    if hasattr(pre, "stored_arrays"):  # the rotated rest inverse: dense, packed or HODLR
+        return bsr + sum(d.capacity for d in pre.stored_arrays())
+    dense = [getattr(pre, name, None) for name in ("V", "W")]  # the two-level coarse space
+    return bsr + sum(d.capacity for d in dense if d is not None)

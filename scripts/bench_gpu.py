@@ -42,38 +42,8 @@ from warpsoft.solvers import BlockJacobi, FusedCG, LaggedLU, RotatedRestInverse,
 from warpsoft.solvers.experimental import (BlasRestInverse, FusedCGUpper, GatherAssembly, HODLRRestInverse,
                                            RotatedTwoLevel, StagedPackedRestInverse)
 
-from _common import (RESOLUTIONS, blas_specs, equilibrium_positions, gemm_specs, guess_spec, robot_for,
-                     time_steps)
-
-
-def copy_bandwidth(device, nbytes=1 << 28):
-    """Device-to-device copy bandwidth [B/s], counting bytes read plus bytes written."""
-    a = wp.zeros(nbytes // 4, dtype=wp.float32, device=device)
-    b = wp.zeros_like(a)
-    wp.copy(b, a)
-    wp.synchronize_device(device)
-    ts = []
-    for _ in range(10):
-        t = time.perf_counter()
-        wp.copy(b, a)
-        wp.synchronize_device(device)
-        ts.append(time.perf_counter() - t)
-    return 2 * nbytes / float(np.median(ts))
-
-
-def cg_iteration_bytes(solver):
-    """Bytes one CG iteration must move at least: BSR values + columns, the gathered x, ~6 vector
-    passes, and the stored dense inverse (the rotated rest inverse) or coarse space (two-level)
-    once, shared by a batch."""
-    model = solver.model
-    s = 8 if model.dtype == "float64" else 4
-    n3 = 3 * model.num_nodes
-    bsr = model.nnzb * (9 * s + 4) + model.nnzb * 3 * s + n3 * s + 6 * 2 * n3 * s
-    pre = solver.preconditioner
-    if hasattr(pre, "stored_arrays"):  # the rotated rest inverse: dense, packed or HODLR
-        return bsr + sum(d.capacity for d in pre.stored_arrays())
-    dense = [getattr(pre, name, None) for name in ("V", "W")]  # the two-level coarse space
-    return bsr + sum(d.capacity for d in dense if d is not None)
+from _common import (RESOLUTIONS, blas_specs, cg_iteration_bytes, copy_bandwidth, equilibrium_positions, gemm_specs,
+                     guess_spec, robot_for, time_steps)
 
 
 def measure(sim, u, steps, warmup=3):
