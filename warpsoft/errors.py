@@ -59,6 +59,18 @@ class Undecided(WarpsoftError, RuntimeError):
     """A factorisation could not decide an inertia (breakdown or too large a backward error)."""
 
 
+class Unobservable(LMIInfeasible, ValueError):
+    """The sensors do not see some modes of the reduced model, so no observer can estimate them.
+
+    Attribute ``modes``: one dict per unobservable mode (its eigenvalue, the reduced coordinates
+    it lives on).
+    """
+
+    def __init__(self, message, modes=None):
+        super().__init__(message)
+        self.modes = modes or []
+
+
 class CertificateFailed(WarpsoftError, RuntimeError):
     """A designed gain failed its own independent full-order check (a numerical failure)."""
 

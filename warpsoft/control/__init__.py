@@ -1,9 +1,13 @@
 """Reduced-order control with full-order guarantees (paper sections III-B to IV): the LMI algebra
-(`lmi`), the designs and their certificates (`design`), and the in-simulation feedback."""
+(`lmi`), the designs and their certificates (`design`), the reduced observer certified on the
+augmented loop (`observer`), and the in-simulation feedback."""
 from warpsoft.control import lmi
 from warpsoft.control.design import (Certificate, Controller, certify, choose_eps, closed_loop_stability,
                                      design_controller, lqr_gain, open_loop_decay)
 from warpsoft.control.feedback import StateFeedback
+from warpsoft.control.observer import (OutputFeedback, certify_output_feedback, check_observer, design_observer,
+                                       kalman_observer)
 
 __all__ = ["lmi", "design_controller", "certify", "Controller", "Certificate", "choose_eps", "lqr_gain",
-           "open_loop_decay", "closed_loop_stability", "StateFeedback"]
+           "open_loop_decay", "closed_loop_stability", "StateFeedback", "OutputFeedback", "design_observer",
+           "kalman_observer", "certify_output_feedback", "check_observer"]
