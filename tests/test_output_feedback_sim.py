@@ -1,0 +1,121 @@
+"""The reduced observer in the loop as device kernels (warpsoft.control.output_feedback, issue 25).
+
+Truths: the host reference of the observer (OutputFeedback.tensions / update, numpy) fed with the
+readings the Simulator records (traj.outputs without noise, traj.measurements with it, both computed
+on the host from the recorded states by warpsoft.sim.sensors); the applied tensions are the
+trajectory's record. A small two-cable beam with two markers and a cable encoder."""
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _systems import modal_basis  # noqa: E402
+
+import warpsoft as ws  # noqa: E402
+from warpsoft.control.design import design_controller  # noqa: E402
+from warpsoft.control.observer import design_observer  # noqa: E402
+from warpsoft.control.output_feedback import ObserverFeedback  # noqa: E402
+from warpsoft.errors import ModelError  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_blas_thread")
+
+DT = 0.01
+STD = 2e-5      # [m]: visible against the ~1e-3 m deflections
+
+
+def sensed_beam(markers=(("tip", 1.0), ("mid", 0.5)), encoder=True, std=STD):
+    """tests/_systems.robot_and_basis's beam (two cables) with markers on its axis at the given fractions
+    of its length and an encoder on the top cable."""
+    L, H = 0.05, 0.01
+    mesh = ws.mesh.beam(size=(L, H, H), cells=(8, 2, 2))
+    robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.35, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
+                         gravity=(0.0, -9.81, 0.0))
+    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
+    robot.add_cable([[-0.01, 0.8 * H, 0.5 * H], [0.3 * L, 0.8 * H, 0.5 * H], [L, 0.8 * H, 0.5 * H]],
+                    pull_point=True, name="top")
+    robot.add_cable([[-0.01, 0.2 * H, 0.5 * H], [0.3 * L, 0.2 * H, 0.5 * H], [L, 0.2 * H, 0.5 * H]],
+                    pull_point=True, name="bottom")
+    for name, f in markers:
+        robot.add_marker(name, [f * L, 0.5 * H, 0.5 * H], noise_std=std)
+    if encoder:
+        robot.add_cable_sensor("enc_top", "top", noise_std=std)
+    return robot
+
+
+@pytest.fixture(scope="module")
+def design():
+    robot = sensed_beam()
+    lin = robot.linearize([0.1, 0.1])
+    proj = modal_basis(lin, 2, 2)
+    ctrl = design_controller(lin, proj, dt=DT)
+    ofb = design_observer(lin, proj, ctrl)
+    assert ofb.certificate.verified
+    start = robot.equilibrium([0.25, 0.05], guess=lin.q0.reshape(-1, 3)).positions
+    return robot, lin, ofb, start
+
+
+def host_loop(ofb, readings, xi0):
+    """xi_k and u_k of the host reference driven by the recorded readings."""
+    xi, xis, us = np.asarray(xi0, float), [np.asarray(xi0, float)], []
+    for y in readings:
+        us.append(ofb.tensions(xi))
+        xi = ofb.update(xi, y)
+        xis.append(xi)
+    return np.array(xis), np.array(us)
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_device_observer_matches_host_reference(design, noisy):
+    robot, lin, ofb, start = design
+    steps = 60
+    sim = ws.Simulator(robot, dt=DT, initial_positions=start, sensor_seed=7)
+    obs = ObserverFeedback(sim, ofb, noisy=noisy, history=steps)
+    tr = sim.run(steps * DT, tensions=obs)
+    assert tr.measurements is not None                      # the sensors are noisy: the record has both
+    readings = (tr.measurements if noisy else tr.outputs)[:steps]
+    # the device read exactly the recorded readings (noise drawn from default_rng((seed, step)))
+    np.testing.assert_allclose(obs.readings(), readings, rtol=0, atol=1e-12)
+    if noisy:
+        assert np.abs(tr.measurements - tr.outputs).max() > 0.5 * STD   # the noise is really there
+    xis, us = host_loop(ofb, readings, np.zeros(ofb.r))
+    est = obs.estimates()
+    assert est.shape == xis.shape
+    scale = np.abs(xis).max()
+    assert scale > 1e-4                                     # the estimate moves (the start is off equilibrium)
+    np.testing.assert_allclose(est, xis, rtol=0, atol=1e-10 * max(scale, 1.0))
+    # recorded tensions: sample 0 is u(xi_0), sample k + 1 the tension held over step k
+    np.testing.assert_allclose(tr.tensions[1:], us, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(tr.tensions[0], ofb.tensions(np.zeros(ofb.r)), rtol=0, atol=1e-12)
+    assert tr.info["observer_steps"] == steps
+
+
+def test_estimate_converges_in_closed_loop(design):
+    """The certified loop: the estimate's error e = xi - W^T x shrinks (noise-free), against the state
+    computed from the recorded trajectory."""
+    robot, lin, ofb, start = design
+    steps = 150
+    sim = ws.Simulator(robot, dt=DT, initial_positions=start)
+    obs = ObserverFeedback(sim, ofb, noisy=False, history=steps)
+    tr = sim.run(steps * DT, tensions=obs)
+    T = len(tr.times)
+    v = tr.velocities.reshape(T, -1)[:, lin.free_dofs]
+    d = (tr.positions.reshape(T, -1) - lin.q0[None])[:, lin.free_dofs]
+    err = np.linalg.norm(obs.estimates() - np.hstack([v, d]) @ ofb.W, axis=1)
+    assert err[0] > 0 and err[-1] < 0.1 * err[0]
+
+
+def test_refuses_other_dt_and_other_sensors(design):
+    robot, lin, ofb, start = design
+    with pytest.raises(ModelError, match="dt"):
+        ObserverFeedback(ws.Simulator(robot, dt=2 * DT), ofb)
+    other = sensed_beam(encoder=False)                        # other outputs (no encoder)
+    with pytest.raises(ModelError, match="outputs"):
+        ObserverFeedback(ws.Simulator(other, dt=DT), ofb)
+    moved = sensed_beam(markers=(("tip", 1.0), ("mid", 0.4)))  # same names, the marker elsewhere
+    with pytest.raises(ModelError, match="signature"):
+        ObserverFeedback(ws.Simulator(moved, dt=DT), ofb)
+    bare = sensed_beam(markers=(), encoder=False)
+    with pytest.raises(ModelError, match="no sensors"):
+        ObserverFeedback(ws.Simulator(bare, dt=DT), ofb)
