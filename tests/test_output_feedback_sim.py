@@ -84,7 +84,7 @@ def test_device_observer_matches_host_reference(design, noisy):
     assert est.shape == xis.shape
     scale = np.abs(xis).max()
     assert scale > 1e-4                                     # the estimate moves (the start is off equilibrium)
-    np.testing.assert_allclose(est, xis, rtol=0, atol=1e-10 * max(scale, 1.0))
+    np.testing.assert_allclose(est, xis, rtol=0, atol=1e-10 * scale)
     # recorded tensions: sample 0 is u(xi_0), sample k + 1 the tension held over step k
     np.testing.assert_allclose(tr.tensions[1:], us, rtol=0, atol=1e-10)
     np.testing.assert_allclose(tr.tensions[0], ofb.tensions(np.zeros(ofb.r)), rtol=0, atol=1e-12)
