@@ -119,3 +119,35 @@ def test_refuses_other_dt_and_other_sensors(design):
     bare = sensed_beam(markers=(), encoder=False)
     with pytest.raises(ModelError, match="no sensors"):
         ObserverFeedback(ws.Simulator(bare, dt=DT), ofb)
+
+
+def test_device_readings_equal_host_sensors_at_random_states():
+    """The measurement kernel (markers' positions and velocities, cable lengths with the pull point) against
+    warpsoft.sim.sensors' host measurement at perturbed states."""
+    import warp as wp
+
+    from warpsoft.control.output_feedback import sensor_tables
+    from warpsoft.kernels.observer_law import observer_kernels
+    from warpsoft.sim import sensors as sen
+
+    robot = sensed_beam()
+    robot.add_marker("vel", [0.03, 0.005, 0.005], measure_velocity=True)
+    robot.add_cable_sensor("enc_bottom", "bottom")
+    rng = np.random.default_rng(0)
+    t = sensor_tables(robot.sensors)
+    p = len(sen.output_names(robot.sensors))
+    S, vec3, vec4 = wp.float64, wp.types.vector(3, wp.float64), wp.types.vector(4, wp.float64)
+    k = observer_kernels(S)["measure_innovation"]
+    for _ in range(3):
+        q = robot.mesh.nodes + 1e-3 * rng.standard_normal(robot.mesh.nodes.shape)
+        v = rng.standard_normal(q.shape)
+        y, nu = wp.zeros(p, dtype=S), wp.zeros(p, dtype=S)
+        i32 = lambda a: wp.array(a, dtype=wp.int32)  # noqa: E731
+        wp.launch(k, p, inputs=[wp.array(q, dtype=vec3), wp.array(v, dtype=vec3), i32(t["kind"]), i32(t["point"]),
+                                i32(t["axis"]), i32(t["seg_start"]), i32(t["seg_end"]), wp.array(t["nodes"], dtype=wp.int32),
+                                wp.array(t["weights"], dtype=vec4), wp.array(t["rest"], dtype=vec3), wp.zeros(p, dtype=S),
+                                wp.zeros(p, dtype=S), wp.zeros((p, 1), dtype=S), wp.zeros(1, dtype=S), y, nu])
+        truth = sen.measure_all(robot.sensors, q, v)
+        assert np.abs(truth).max() > 0
+        np.testing.assert_allclose(y.numpy(), truth, rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(nu.numpy(), truth, rtol=1e-14, atol=1e-15)
