@@ -138,6 +138,8 @@ class ObserverFeedback:
         self.u_min = arr(np.where(np.isfinite(self.u_min_np), self.u_min_np, -1e30))
         self.u_max = arr(np.where(np.isfinite(self.u_max_np), self.u_max_np, 1e30))
         self.noise = wp.zeros(p, dtype=S, device=dev)
+        # on the cpu device the host writes the noise into the array's memory (no copy launch)
+        self._noise_view = self.noise.numpy() if dev.is_cpu else None
         self.y = wp.zeros(p, dtype=S, device=dev)
         self.nu = wp.zeros(p, dtype=S, device=dev)
         self.xi = wp.zeros(r, dtype=S, device=dev)
@@ -184,7 +186,10 @@ class ObserverFeedback:
         k, dev = self.kernels, self.model.device
         if self._has_noise:
             z = _sensors.reading_noise(self.sim.sensors, self.sim.sensor_seed, [self.sim.steps])[0]
-            self.noise.assign(z.astype(self.model.np_dtype))
+            if self._noise_view is not None:
+                self._noise_view[:] = z
+            else:
+                self.noise.assign(z.astype(self.model.np_dtype))
         t = self.tables
         wp.launch(k["measure_innovation"], self.p, device=dev, inputs=[
             q_n, v_k, t["kind"], t["point"], t["axis"], t["seg_start"], t["seg_end"], t["nodes"], t["weights"],
