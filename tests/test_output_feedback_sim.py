@@ -67,10 +67,10 @@ def host_loop(ofb, readings, xi0):
 
 
 @pytest.mark.parametrize("noisy", [False, True])
-def test_device_observer_matches_host_reference(design, noisy):
+def test_device_observer_matches_host_reference(design, noisy, device):
     robot, lin, ofb, start = design
     steps = 60
-    sim = ws.Simulator(robot, dt=DT, initial_positions=start, sensor_seed=7)
+    sim = ws.Simulator(robot, dt=DT, initial_positions=start, sensor_seed=7, device=device, graph=False)
     obs = ObserverFeedback(sim, ofb, noisy=noisy, history=steps)
     tr = sim.run(steps * DT, tensions=obs)
     assert tr.measurements is not None                      # the sensors are noisy: the record has both
@@ -151,3 +151,26 @@ def test_device_readings_equal_host_sensors_at_random_states():
         assert np.abs(truth).max() > 0
         np.testing.assert_allclose(y.numpy(), truth, rtol=1e-14, atol=1e-15)
         np.testing.assert_allclose(nu.numpy(), truth, rtol=1e-14, atol=1e-15)
+
+
+def test_cuda_graph_noise_free_observer_and_refusals(design):
+    """Under CUDA graph capture a noise-free observer without history replays the same loop as the uncaptured
+    one; a noisy one, or one with a history, is refused."""
+    import warp as wp
+
+    if not wp.is_cuda_available() or not wp.is_conditional_graph_supported():
+        pytest.skip("needs CUDA with conditional graph nodes")
+    robot, lin, ofb, start = design
+    runs = []
+    for graph in (False, True):
+        sim = ws.Simulator(robot, dt=DT, initial_positions=start, device="cuda:0", graph=graph)
+        assert sim.graph == graph
+        obs = ObserverFeedback(sim, ofb, noisy=False)
+        runs.append(sim.run(40 * DT, tensions=obs).tensions)
+    assert np.abs(runs[0] - runs[0][0]).max() > 1e-4
+    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-8)
+    sim = ws.Simulator(robot, dt=DT, device="cuda:0", graph=True)
+    with pytest.raises(ModelError, match="graph=False"):
+        ObserverFeedback(sim, ofb)
+    with pytest.raises(ModelError, match="graph=False"):
+        ObserverFeedback(sim, ofb, noisy=False, history=10)

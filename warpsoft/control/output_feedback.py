@@ -20,7 +20,8 @@ Noise: drawn on the host from the generator the Simulator uses for its record,
 reading_noise), and uploaded per step (a p-vector; skipped when every std is 0). So the reading the
 device observer uses at step k is exactly ``traj.measurements[k]`` (``Simulator.measure()`` at that
 step), up to the rounding of the device's sums. A noisy observer therefore needs the host each step
-and is refused under CUDA graph capture (``Simulator(graph=False)``); a noise-free one is capturable.
+and is refused under CUDA graph capture (``Simulator(graph=False)``), as is a history; a noise-free one
+without history is capturable (its kernels read only device arrays).
 
 History: with ``history=K`` the estimates xi_0..xi_K and readings y_0..y_{K-1} of the first K steps
 after construction / :meth:`reset` are kept on the device (:meth:`estimates`, :meth:`readings`).
@@ -109,10 +110,10 @@ class ObserverFeedback:
         if ofb.W.shape[0] != 2 * robot.free_dofs.size:
             raise ModelError(f"ObserverFeedback: the observer's basis has {ofb.W.shape[0]} rows, and the robot has "
                              f"2 x {robot.free_dofs.size} states (x = (v, d) of its free DOFs): another robot")
-        if simulator.graph and noisy and np.any(_sensors.noise_std(simulator.sensors) > 0):
-            raise ModelError("ObserverFeedback: a noisy observer uploads each step's noise from the host, which a "
-                             "captured CUDA graph cannot replay; build the Simulator with graph=False (or "
-                             "noisy=False)")
+        if simulator.graph and ((noisy and np.any(_sensors.noise_std(simulator.sensors) > 0)) or history):
+            raise ModelError("ObserverFeedback: a noisy observer uploads each step's noise from the host and the "
+                             "history is written at the host's step count, which a captured CUDA graph cannot replay; "
+                             "build the Simulator with graph=False (or use noisy=False and history=0)")
         if simulator.pull_only:
             u_min = np.maximum(u_min, 0.0)
         self.sim, self.model, self.robot, self.ofb = simulator, model, robot, ofb
