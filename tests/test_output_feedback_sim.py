@@ -174,3 +174,17 @@ def test_cuda_graph_noise_free_observer_and_refusals(design):
         ObserverFeedback(sim, ofb)
     with pytest.raises(ModelError, match="graph=False"):
         ObserverFeedback(sim, ofb, noisy=False, history=10)
+
+
+def test_simulator_runs_the_observer_given_as_tensions(design):
+    """sim.run(T, tensions=ofb) builds the device observer (OutputFeedback.feedback_for): the same loop as an
+    explicit ObserverFeedback."""
+    robot, lin, ofb, start = design
+    runs = []
+    for explicit in (True, False):
+        sim = ws.Simulator(robot, dt=DT, initial_positions=start, sensor_seed=3)
+        runs.append(sim.run(20 * DT, tensions=ObserverFeedback(sim, ofb) if explicit else ofb))
+    assert runs[1].info["feedback"] == "observer (explicit)"
+    np.testing.assert_array_equal(runs[1].tensions, runs[0].tensions)
+    with pytest.raises(ModelError, match="dt"):
+        ws.Simulator(robot, dt=0.005).run(0.01, tensions=ofb)

@@ -7,7 +7,8 @@ from warpsoft.control.design import (Certificate, Controller, certify, choose_ep
 from warpsoft.control.feedback import StateFeedback
 from warpsoft.control.observer import (OutputFeedback, certify_output_feedback, check_observer, design_observer,
                                        kalman_observer)
+from warpsoft.control.output_feedback import ObserverFeedback
 
 __all__ = ["lmi", "design_controller", "certify", "Controller", "Certificate", "choose_eps", "lqr_gain",
            "open_loop_decay", "closed_loop_stability", "StateFeedback", "OutputFeedback", "design_observer",
-           "kalman_observer", "certify_output_feedback", "check_observer"]
+           "kalman_observer", "certify_output_feedback", "check_observer", "ObserverFeedback"]

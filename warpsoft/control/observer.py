@@ -177,6 +177,14 @@ class OutputFeedback:
         y = np.asarray(y, float).reshape(self.p)
         return self.A_d @ xi + self.B_d @ (self.L @ xi) + self.G @ (y - self.y0 - self.C_r @ xi)
 
+    def feedback_for(self, simulator, **options):
+        """The observer in `simulator`'s loop as per-step device kernels (so that ``simulator.run(T,
+        tensions=ofb)`` runs it): a :class:`warpsoft.control.output_feedback.ObserverFeedback`; options (xi0,
+        u_min, u_max, noisy, history) go to it. Refused (ModelError) for another dt or other sensors."""
+        from warpsoft.control.output_feedback import ObserverFeedback
+
+        return ObserverFeedback(simulator, self, **options)
+
 
 def check_observer(ofb, dt, output_names=None, sensor_signature=None):
     """Refuse (ModelError) an observer run at another step or on other sensors than it was designed
