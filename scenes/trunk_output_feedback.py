@@ -10,7 +10,8 @@ scenes/trunk.py: the equilibrium with cable 0 pulled by 0.3 N, then released. Ru
     state_feedback             the certified sampled state feedback (it reads the full state)
     output_feedback            the observer on a tip marker and two markers along the body (0.1 mm noise)
     output_feedback_encoders   the observer on the eight cable encoders alone (0.05 mm noise), or its
-                               refusal (unobservable reduced modes, or no certified gain)
+                               refusal (unobservable reduced modes, or no certified gain: then the
+                               weakest-seen modes, PBH sigma < 1e-3, are in metrics.json)
     output_feedback_noise10x   the markers' observer with ten times the noise (1 mm)
     kalman                     the steady-state Kalman gain of the reduced model on the markers (if
                                its augmented loop is certified; else reported as refused, not run)
@@ -131,6 +132,22 @@ def modal_projection(lin, r_v=3, r_d=3):
     return ws.Projection(Vv, Vd, lin.M @ Vv, lin.M @ Vd, inner_product="mass")
 
 
+def weak_modes(lin, proj, dt, tol=1e-3):
+    """The reduced modes the sensors see least (PBH sigma below `tol`; Unobservable's test is 1e-8): for
+    a refusal that is not unobservability, which modes are nearly so."""
+    from warpsoft.control.observer import discrete_reduced_model, unobservable_modes
+    A_d, _ = discrete_reduced_model(lin, proj, dt)
+    rv, rd = proj.Vv.shape[1], proj.Vd.shape[1]
+    V = np.zeros((2 * lin.n, rv + rd))
+    V[:lin.n, :rv], V[lin.n:, rv:] = proj.Vv, proj.Vd
+    C = lin.C.toarray()
+    names = [f"v{i + 1}" for i in range(rv)] + [f"d{i + 1}" for i in range(rd)]
+    modes = unobservable_modes(A_d, C @ V, dt, tol=tol, coordinate_names=names,
+                               row_scale=np.linalg.norm(C, axis=1) * np.linalg.norm(V, 2))
+    return [dict(continuous=[md["continuous"].real, md["continuous"].imag], sigma=float(md["sigma"]),
+                 coordinates=md["coordinates"]) for md in modes]
+
+
 def _x_history(tr, lin):
     T = len(tr.times)
     v = tr.velocities.reshape(T, -1)[:, lin.free_dofs]
@@ -188,7 +205,8 @@ def run_experiment(args, log=print):
             dict(eigenvalue=[mm["eigenvalue"].real, mm["eigenvalue"].imag], coordinates=mm["coordinates"],
                  sigma=mm["sigma"]) for mm in (e.args[1] if len(e.args) > 1 else [])])
     except (LMIInfeasible, CertificateFailed) as e:
-        refusals["output_feedback_encoders"] = dict(reason=type(e).__name__, message=str(e))
+        refusals["output_feedback_encoders"] = dict(reason=type(e).__name__, message=str(e),
+                                                    weakly_observable_modes=weak_modes(lin_e, proj, args.dt))
     timings["design_output_feedback_encoders_s"] = time.perf_counter() - t
     observers["output_feedback_noise10x"] = observers["output_feedback"]   # same sensors, same certified design
     if not args.no_kalman:
