@@ -15,10 +15,13 @@ from warpsoft.control.design import Certificate, Controller, choose_eps, design_
 from warpsoft.control.feedback import StateFeedback
 from warpsoft.control.inverse_statics import InverseStaticsResult, inverse_statics
 from warpsoft.control.region import Region, certified_region
+from warpsoft.control.observer import OutputFeedback, certify_output_feedback, design_observer, kalman_observer
+from warpsoft.control.output_feedback import ObserverFeedback
 from warpsoft.control.robust import ParameterBox, certify_robust, robust_design
 from warpsoft.errors import (CertificateFailed, ConvergenceError, FileFormatError, InvalidEps,
                              InvertedElementsError, LMIInfeasible, MeshError, MissingFolderError, ModelError,
-                             ReductionError, SimulationError, Undecided, USDExportError, WarpsoftError)
+                             ReductionError, SimulationError, Undecided, Unobservable, USDExportError,
+                             WarpsoftError)
 from warpsoft.io import metrics, plots, usd
 from warpsoft.linear.equilibrium import Equilibrium
 from warpsoft.linear.linear_model import LinearModel
@@ -48,7 +51,8 @@ __all__ = [
     # linearisation, reduction, control
     "Equilibrium", "LinearModel", "Snapshots", "collect_snapshots", "Projection", "ReducedModel", "pod", "modal",
     "sobt", "design_controller", "Controller", "Certificate", "StateFeedback", "choose_eps", "lqr_gain",
-    "open_loop_decay", "ParameterBox", "robust_design", "certify_robust",
+    "open_loop_decay", "ParameterBox", "robust_design", "certify_robust", "design_observer", "certify_output_feedback",
+    "kalman_observer", "OutputFeedback", "ObserverFeedback",
     "Region", "certified_region",
     # inverse statics, points of the body (effectors, markers)
     "inverse_statics", "InverseStaticsResult", "EmbeddedPoints", "embed_points",
@@ -57,6 +61,6 @@ __all__ = [
     # errors
     "WarpsoftError", "MeshError", "ModelError", "SimulationError", "ConvergenceError", "LMIInfeasible",
     "InvalidEps", "Undecided", "CertificateFailed", "ReductionError", "USDExportError", "MissingFolderError",
-    "InvertedElementsError", "FileFormatError",
+    "InvertedElementsError", "FileFormatError", "Unobservable",
     "__version__",
 ]
