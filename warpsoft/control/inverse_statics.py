@@ -4,9 +4,11 @@ Given effector points of the body (`warpsoft.sim.points.EmbeddedPoints`, or rest
 embedded here) and a target position for each [m], find tensions u [N] in [u_min, u_max]
 (pull-only by default: u_min = 0) that minimise
 
-    F(u) = sum_p ||x_p(q(u)) - t_p||^2 + w ||u||^2      [m^2]
+    F(u) = sum_p ||A (x_p(q(u)) - t_p)||^2 + w ||u||^2      [m^2]
 
-over the *nonlinear* static equilibrium q(u) of eq. (2), f(q) + P + H(q)^T u = 0, with a small
+(A = I, all three coordinates, unless `axes` names fewer: then only the components of the
+effector positions along those directions are matched and the others follow, e.g. a tip held
+across its axis with its axial coordinate free) over the *nonlinear* static equilibrium q(u) of eq. (2), f(q) + P + H(q)^T u = 0, with a small
 Tikhonov weight w on the tensions. As SoftRobots.Inverse does per step, each iteration
 linearises the equilibrium map at the current equilibrium (q, u),
 
@@ -67,6 +69,8 @@ class InverseStaticsResult:
             (the first solve, from the rest shape or `guess`, included).
         timings: seconds, {"total", "equilibrium", "sensitivity", "qp"}.
         history: one dict per iteration (objective [m^2], step [N], alpha, residual_max_m).
+        axes: (c, 3) the directions matched (None: all three); then residual_m, the gradient and the
+            objective are of the components A (x_p - t_p), and `sensitivity` is still the full (3k, m).
     """
 
     u: np.ndarray
@@ -92,6 +96,7 @@ class InverseStaticsResult:
     newton_iterations: int
     timings: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
+    axes: np.ndarray | None = None
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -200,6 +205,24 @@ def _check_workspace(robot, effectors, targets, factor):
                          "give targets in metres near the robot, or raise workspace_factor")
 
 
+def _axes(axes) -> np.ndarray | None:
+    """`axes` as (c, 3) orthonormal rows, 1 <= c <= 3 (None: all three coordinates)."""
+    if axes is None:
+        return None
+    try:
+        A = np.atleast_2d(np.asarray(axes, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise ModelError(f"inverse statics: axes must be (c, 3) directions (c = 1, 2 or 3); got {axes!r}") from None
+    if A.ndim != 2 or A.shape[1] != 3 or not 1 <= A.shape[0] <= 3 or not np.all(np.isfinite(A)):
+        raise ModelError(f"inverse statics: axes must be (c, 3) finite directions, c = 1, 2 or 3 (the components of "
+                         f"the effector positions to match); got shape {A.shape}")
+    dev = float(np.abs(A @ A.T - np.eye(A.shape[0])).max())
+    if dev > 1e-9:
+        raise ModelError(f"inverse statics: axes must be orthonormal rows (A A^T = I; off by {dev:.3g}); "
+                         "orthonormalise them, e.g. numpy.linalg.qr(A.T)[0].T")
+    return A
+
+
 def _positive(name, val, allow_zero=False, allow_inf=False):
     try:
         x = float(val)
@@ -303,7 +326,7 @@ def _qp_step(S, r, u, w, lo, hi, max_step):
 def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regularization=1e-6, u_init=None,
                     guess=None, tol=1e-7, objective_tol=1e-12, max_iterations=30, max_halvings=12,
                     max_step=None, reach_tol=1e-4, bound_tol=1e-6, workspace_factor=2.0,
-                    equilibrium_options=None) -> InverseStaticsResult:
+                    equilibrium_options=None, axes=None) -> InverseStaticsResult:
     """Tensions in [u_min, u_max] whose nonlinear static equilibrium puts the effectors nearest the
     targets (least squares, regularised); see the module docstring for the method.
 
@@ -331,6 +354,9 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
         workspace_factor: a target farther than workspace_factor times the robot's size (its rest
             bounding-box diagonal) from its effector's rest position is refused (ModelError).
         equilibrium_options: dict of options for `robot.equilibrium` (tol, max_iterations, ...).
+        axes: (c, 3) orthonormal directions: match only the components of every effector's position
+            along them (the residual, the reach test and the objective are of A (x_p - t_p)); the
+            other components follow. Default None: all three coordinates.
     Returns an `InverseStaticsResult`. Raises ModelError for bad input, ConvergenceError where
     the first equilibrium or a QP fails.
     """
@@ -343,6 +369,8 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
     eff = _effectors(robot, effectors)
     tgt = _targets(eff, targets)
     lo, hi = _bounds(robot, u_min, u_max)
+    A = _axes(axes)
+    Ak = np.eye(3 * len(eff)) if A is None else np.kron(np.eye(len(eff)), A)   # the matched components
     reg = _positive("regularization", regularization, allow_zero=True)
     tol = _positive("tol", tol)
     objective_tol = _positive("objective_tol", objective_tol, allow_zero=True)
@@ -372,8 +400,11 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
             timings["equilibrium"] += time.perf_counter() - t0
             work["solves"] += 1
 
+    def along(dx):      # (k, 3) -> (k, c): the matched components
+        return dx if A is None else dx @ A.T
+
     def objective(x, v, w):
-        return float(np.sum((x - tgt) ** 2) + w * float(v @ v))
+        return float(np.sum(along(x - tgt) ** 2) + w * float(v @ v))
 
     free = robot.free_dofs
     eq = equilibrium(u, guess)
@@ -388,9 +419,10 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
     while True:
         t0 = time.perf_counter()
         S, dq_du = _sensitivities(robot, eff, q, u)
+        SA = Ak @ S
         timings["sensitivity"] += time.perf_counter() - t0
         if w is None:
-            smax = float(np.linalg.norm(S, 2))
+            smax = float(np.linalg.norm(SA, 2))
             if smax == 0.0:
                 raise ModelError(f"inverse statics: no cable moves the effectors {eff.names} (their sensitivity to "
                                  "the tensions is zero: are they on fixed nodes?); choose points that the cables move")
@@ -399,7 +431,7 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
         if it >= max_iterations:
             break
         t0 = time.perf_counter()
-        v, pred = _qp_step(S, (tgt - x).ravel(), u, w, lo, hi, max_step)
+        v, pred = _qp_step(SA, along(tgt - x).ravel(), u, w, lo, hi, max_step)
         timings["qp"] += time.perf_counter() - t0
         scale = max(float(np.abs(u).max()), float(np.abs(v).max()))
         step = float(np.abs(v - u).max())
@@ -433,12 +465,12 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
             break
         it += 1
         history.append(dict(objective=Ft, step=step * alpha, alpha=alpha,
-                            residual_max_m=float(np.linalg.norm(x - tgt, axis=1).max())))
+                            residual_max_m=float(np.linalg.norm(along(x - tgt), axis=1).max())))
         log.debug("inverse statics: iteration %d, alpha %.3g, objective %.3e m^2", it, alpha, Ft)
 
-    res = np.linalg.norm(x - tgt, axis=1)
+    res = np.linalg.norm(along(x - tgt), axis=1)
     res_max, res_rms = float(res.max()), float(np.sqrt(np.mean(res ** 2)))
-    gradient = 2.0 * S.T @ (x - tgt).ravel() + 2.0 * w * u
+    gradient = 2.0 * SA.T @ along(x - tgt).ravel() + 2.0 * w * u
     finite = np.concatenate([lo[np.isfinite(lo)], hi[np.isfinite(hi)]])
     tscale = max(float(np.abs(u).max()), float(np.abs(finite).max()) if finite.size else 0.0, 1e-300)
     active_lower = [names[i] for i in np.flatnonzero(u - lo <= bound_tol * tscale)]
@@ -446,6 +478,8 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
     reached = bool(res_max <= reach_tol)
     worst = eff.names[int(np.argmax(res))]
     bounds_txt = f"tensions at their bounds: lower {active_lower}, upper {active_upper}"
+    if A is not None:
+        bounds_txt += f" (distances along the {len(A)} given axes; the other components follow)"
     if reached:
         status = (f"reached: every effector is within {res_max:.3g} m of its target (reach_tol {reach_tol:g} m); "
                   f"{bounds_txt}")
@@ -469,4 +503,4 @@ def inverse_statics(robot, effectors, targets, *, u_min=0.0, u_max=None, regular
         residual_m=res, residual_rms_m=res_rms, residual_max_m=res_max, active_lower=active_lower,
         active_upper=active_upper, gradient=gradient, sensitivity=S, objective=F, regularization_weight=float(w),
         reached=reached, converged=converged, message=message, iterations=it, equilibrium_solves=work["solves"],
-        newton_iterations=work["newton"], timings=timings, history=history)
+        newton_iterations=work["newton"], timings=timings, history=history, axes=A)

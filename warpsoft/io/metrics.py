@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["settling_time", "overshoot", "oscillations", "projection", "norms", "summary", "trajectory_summary", "decay_rate"]
+__all__ = ["settling_time", "overshoot", "oscillations", "projection", "norms", "summary", "trajectory_summary", "decay_rate",
+           "band_settling_time", "window_mean", "window_rms"]
 
 
 def _flat(d, name="d") -> np.ndarray:
@@ -194,3 +195,45 @@ def decay_rate(times, V, band=(1e-8, 1e-2), min_samples=5):
         return None
     slope = np.polyfit(times[keep], np.log(r[keep]), 1)[0]
     return float(-slope)
+
+
+# ----------------------------------------------------------------------------- tracking
+def _window(times, values, start, end, what):
+    times = np.asarray(times, dtype=np.float64).ravel()
+    values = np.asarray(values, dtype=np.float64).ravel()
+    if values.size != times.size:
+        raise ValueError(f"{what}: {values.size} values for {times.size} times")
+    if not end > start:
+        raise ValueError(f"{what}: the window [{start}, {end}] s is empty; give start < end")
+    keep = (times >= start - 1e-12) & (times <= end + 1e-12)
+    if not keep.any():
+        raise ValueError(f"{what}: no sample in [{start:g}, {end:g}] s (the record spans [{times[0]:g}, "
+                         f"{times[-1]:g}] s)")
+    return times[keep], values[keep]
+
+
+def band_settling_time(times, error, tol, start, end):
+    """The settling time [s, from `start`] of an error history (T,) [m] into the band
+    error <= tol over the window [start, end]: the first sample time after which every sample
+    of the window is within the band, minus `start` (0 if all are). None when the window's last
+    sample is outside the band (it did not settle within the window)."""
+    if not tol > 0:
+        raise ValueError(f"band_settling_time: tol must be positive; got {tol}")
+    t, e = _window(times, error, start, end, "band_settling_time")
+    out = np.flatnonzero(e > tol)
+    if out.size == 0:
+        return 0.0
+    if out[-1] == len(e) - 1:
+        return None
+    return float(t[out[-1] + 1] - start)
+
+
+def window_mean(times, values, start, end):
+    """The mean of the samples (T,) in the window [start, end] [s] (evenly spaced samples)."""
+    return float(np.mean(_window(times, values, start, end, "window_mean")[1]))
+
+
+def window_rms(times, values, start, end):
+    """The root mean square of the samples (T,) in the window [start, end] [s]."""
+    v = _window(times, values, start, end, "window_rms")[1]
+    return float(np.sqrt(np.mean(v ** 2)))

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_norms", "plot_reduced_states", "plot_tensions", "plot_captured_energy"]
+__all__ = ["plot_norms", "plot_reduced_states", "plot_tensions", "plot_captured_energy", "plot_tracking_path",
+           "plot_tracking_error"]
 
 _MM = 1e3
 
@@ -245,4 +246,75 @@ def plot_captured_energy(singular_values_v, singular_values_d, path, *, r=None,
         ax.legend(loc="best")
     if title:
         fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_tracking_path(runs: dict, path, *, targets=None, reference=None, groups=None, labels=("e1", "e2"),
+                       title: str | None = None) -> Path:
+    """The effector's path in a plane (two coordinates, e.g. across the tip's axis) against
+    its targets: one panel per group of runs.
+
+    Each run: ``coords`` (T, 2) [m]. targets: (W, 2) [m] (drawn as numbered crosses);
+    reference: (P, 2) [m] a path drawn as a dashed line (e.g. the circle). groups: {panel title:
+    [run names]} (default one panel with every run). labels: the coordinates' names.
+    """
+    _check_runs(runs, "plot_tracking_path")
+    groups = groups or {"": list(runs)}
+    for g, names in groups.items():
+        missing = [n for n in names if n not in runs]
+        if missing:
+            raise ValueError(f"plot_tracking_path: group {g!r} names runs {missing} that are not given")
+    fig, axes = _figure(1, len(groups), width=5.0 * len(groups), row_height=4.6, sharex=False)
+    for ax, (g, names) in zip(axes[0], groups.items()):
+        if reference is not None:
+            r = np.asarray(reference, dtype=np.float64).reshape(-1, 2) * _MM
+            ax.plot(r[:, 0], r[:, 1], "k--", lw=0.8, label="reference path")
+        for name in names:
+            c = _get(runs[name], "coords")
+            if c is None:
+                raise ValueError(f"run {name!r} has no 'coords' (T, 2)")
+            c = c.reshape(len(c), -1)[:, :2] * _MM
+            ax.plot(c[:, 0], c[:, 1], lw=1.0, label=str(name))
+        if targets is not None:
+            tg = np.asarray(targets, dtype=np.float64).reshape(-1, 2) * _MM
+            ax.plot(tg[:, 0], tg[:, 1], "kx", ms=8, mew=2, label="waypoints")
+            for i, (x, y) in enumerate(tg):
+                ax.annotate(str(i), (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(f"{labels[0]} [mm]")
+        ax.set_ylabel(f"{labels[1]} [mm]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=7)
+        if g:
+            ax.set_title(g)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_tracking_error(runs: dict, path, *, marks=None, tol=None, title: str | None = None) -> Path:
+    """The tracking error against time (log scale), runs overlaid.
+
+    Each run: ``times`` (T,) [s] and ``error`` (T,) [m]. marks: times [s] drawn as vertical
+    lines (e.g. the segments' starts); tol: a band [m] drawn as a horizontal line."""
+    _check_runs(runs, "plot_tracking_error")
+    fig, axes = _figure(1, 1, row_height=3.4)
+    ax = axes[0, 0]
+    for name, run in runs.items():
+        e = _get(run, "error")
+        if e is None:
+            raise ValueError(f"run {name!r} has no 'error'")
+        e = e.reshape(-1)
+        t = _times(run, name, len(e))
+        ax.plot(t, np.maximum(e, 1e-6) * _MM, lw=1.0, label=str(name))   # floor 1 um: zeros on a log axis
+    for m in marks or ():
+        ax.axvline(float(m), color="0.7", lw=0.6)
+    if tol is not None:
+        ax.axhline(float(tol) * _MM, color="k", ls=":", lw=1.0, label=f"{float(tol) * _MM:g} mm")
+    ax.set_yscale("log")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("tracking error [mm]")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(loc="best", fontsize=7)
+    ax.set_title(title or "Tracking error")
     return _save(fig, path)

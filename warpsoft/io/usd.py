@@ -7,6 +7,8 @@
         fixed                Points: the fixed (Dirichlet) nodes
         cables               Xform
             <cable name>     BasisCurves (linear, one curve): the cable's routing points
+        markers              Xform (only with `markers=`)
+            <marker name>    Points: given points (targets, references), static or per sample
 
 Stage metadata: ``upAxis``, ``metersPerUnit``, ``timeCodesPerSecond`` =
 ``framesPerSecond`` = `fps`, ``startTimeCode`` / ``endTimeCode``, a comment and
@@ -55,6 +57,15 @@ points and extent, constant ``widths`` and, when the trajectory has one tension
 per cable, a time-sampled constant ``primvars:tension`` [N] sampled like the
 points. Cables with fewer than two points are skipped.
 
+Markers
+-------
+``markers={"targets": (k, 3), "reference": (T, k, 3), ...}`` adds one ``UsdGeom.Points`` prim
+per entry under ``/<name>/markers`` (e.g. a tracking experiment's targets, apart from the
+robot): a (k, 3) array [m] is static (a default value), a (T, k, 3) array gives the points at
+the trajectory's T samples and is resampled at the frames like the surface. Widths 1.5% of the
+surface's bounding-box diagonal, a constant displayColor (`marker_colors` per name, default
+green), ``customData["warpsoft:marker"]`` = the name.
+
 Units: the trajectory is in metres; points are written in stage units, i.e.
 divided by `meters_per_unit` (``meters_per_unit=0.01`` writes centimetres).
 `up_axis` is metadata only: coordinates are written as they are, so give the
@@ -91,6 +102,7 @@ _EXTENSIONS = (".usda", ".usdc")
 _SURFACE_COLOR = (0.85, 0.55, 0.35)
 _FIXED_COLOR = (0.8, 0.1, 0.1)
 _CABLE_COLOR = (0.1, 0.2, 0.8)
+_MARKER_COLOR = (0.1, 0.7, 0.2)
 
 
 # ---------------------------------------------------------------------------
@@ -364,6 +376,8 @@ def write(
     interpolation: str = "linear",
     cable_width: float | None = None,
     color=_SURFACE_COLOR,
+    markers: dict | None = None,
+    marker_colors: dict | None = None,
 ) -> Path:
     """Write `trajectory` as a USD stage at `path` (``.usda`` text or ``.usdc`` binary).
 
@@ -381,6 +395,9 @@ def write(
         cable_width: cable curve width in metres (default: 0.5% of the
             diagonal of the surface's bounding box at the first frame).
         color: the surface's displayColor (linear RGB in [0, 1]).
+        markers: {name: points [m]}, each (k, 3) (static) or (T, k, 3) (one set per trajectory
+            sample), written as Points prims under ``/<name>/markers`` (module docstring).
+        marker_colors: {name: RGB} for the markers (default green).
 
     Returns:
         The written path.
@@ -407,6 +424,23 @@ def write(
         raise USDExportError(f"meters_per_unit must be a positive number; got {meters_per_unit!r}")
     if not isinstance(name, str) or not Sdf.Path.IsValidIdentifier(name):
         raise USDExportError(f"name must be a valid USD prim name (letters, digits, '_', not starting with a digit); got {name!r}")
+
+    marker_arrays = {}
+    for mname, pts_ in (markers or {}).items():
+        if not isinstance(mname, str) or not Sdf.Path.IsValidIdentifier(mname):
+            raise USDExportError(f"marker name {mname!r} is not a valid USD prim name (letters, digits, '_')")
+        try:
+            a = np.asarray(pts_, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise USDExportError(f"marker {mname!r}: points must be an array of numbers") from None
+        T_ = len(trajectory.times)
+        if not (a.ndim == 2 and a.shape[1] == 3 or a.ndim == 3 and a.shape[0] == T_ and a.shape[2] == 3) or \
+                a.shape[-2] == 0:
+            raise USDExportError(f"marker {mname!r}: points must be (k, 3) (static) or ({T_}, k, 3) (one set per "
+                                 f"trajectory sample) [m]; got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise USDExportError(f"marker {mname!r}: points must be finite")
+        marker_arrays[mname] = a
 
     if cable_width is not None:
         try:
@@ -552,6 +586,30 @@ def write(
                 e_attr.Set(_extent(c32[k], 0.5 * width), tc)
                 if with_tension:
                     tv.Set(Vt.FloatArray([float(u_frames[k, c])]), tc)
+
+    # -- markers ---------------------------------------------------------
+    if marker_arrays:
+        UsdGeom.Xform.Define(stage, f"/{name}/markers")
+        width = max(0.015 * diag, 1e-6)
+        for mname, a in marker_arrays.items():
+            mp = UsdGeom.Points.Define(stage, f"/{name}/markers/{mname}")
+            k = a.shape[-2]
+            mp.CreateWidthsAttr(Vt.FloatArray.FromNumpy(np.full(k, width, dtype=np.float32)))
+            mp.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+            rgb = (marker_colors or {}).get(mname, _MARKER_COLOR)
+            mp.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, rgb))]))
+            mp.GetPrim().SetCustomDataByKey("warpsoft:marker", mname)
+            p_attr, e_attr = mp.CreatePointsAttr(), mp.CreateExtentAttr()
+            if a.ndim == 2:
+                m32 = np.ascontiguousarray(a * scale, dtype=np.float32)
+                p_attr.Set(Vt.Vec3fArray.FromNumpy(m32))
+                e_attr.Set(_extent(m32, 0.5 * width))
+            else:
+                m32 = np.ascontiguousarray(_interp(a, i0, i1, w) * scale, dtype=np.float32)
+                for kk, code in enumerate(codes):
+                    tc = Usd.TimeCode(float(code))
+                    p_attr.Set(Vt.Vec3fArray.FromNumpy(m32[kk]), tc)
+                    e_attr.Set(_extent(m32[kk], 0.5 * width), tc)
 
     # Write to a temporary file in the same folder, then move it into place,
     # so that a failure never leaves a truncated file behind.
