@@ -225,3 +225,11 @@ def test_cli_design_dt_certifies_the_sampled_loop(small, tmp_path, capsys):
     check_sampling(ctrl, 0.01)
     with pytest.raises(ModelError, match="dt = 0.01 s"):
         check_sampling(ctrl, 0.005)
+
+
+def test_the_sampled_rate_of_a_continuous_rate_below_minus_one_over_dt_is_minus_infinity():
+    """(P - h sym(P A))^-1 P has the eigenvalue 1 / (1 + h mu): for mu <= -1/h no rate is certified (the
+    design then searches the gains' rates from 0 instead of failing on log1p's domain)."""
+    assert sampled.sampled_rate(-100.0, 0.01) == -math.inf
+    assert sampled.sampled_rate(-150.0, 0.01) == -math.inf
+    assert sampled.sampled_rate(sampled.continuous_rate(3.0, 0.01), 0.01) == pytest.approx(3.0, rel=1e-12)

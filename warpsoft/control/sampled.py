@@ -71,7 +71,10 @@ def continuous_rate(lam, h):
 
 
 def sampled_rate(lam_c, h):
-    """The inverse of :func:`continuous_rate`: lambda = ln(1 + h lambda') / h."""
+    """The inverse of :func:`continuous_rate`: lambda = ln(1 + h lambda') / h; -inf where 1 + h lambda' <= 0
+    (a continuous rate at or below -1/h: the sampled condition with L = 0 then holds at no rate)."""
+    if lam_c * h <= -1.0:
+        return -math.inf
     return math.log1p(lam_c * h) / h
 
 
@@ -130,7 +133,7 @@ def sampled_max_decay(lin, W, p, h, lower, estimate=None, rtol=1e-3, cond=None):
         history.append((float(lam), bool(t.feasible), t.reason))
         return t.feasible
 
-    lo = float(lower)
+    lo = float(lower) if np.isfinite(lower) else 0.0     # an open loop certifying no rate: search from 0
     scale = max(abs(lo), 1e-9)
     hi = float(estimate) if estimate is not None and estimate > lo else lo + scale
     while ok(hi):
