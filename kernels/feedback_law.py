@@ -19,6 +19,24 @@ from warpsoft.kernels import kernel
 def controller_kernels(scalar):
     vec3 = wp.types.vector(3, scalar)
 
+    @wp.func
+    def write_limited(s: scalar, j: int, u_min: wp.array(dtype=scalar), u_max: wp.array(dtype=scalar),
+                      u: wp.array(dtype=scalar), saturated: wp.array(dtype=wp.int32),
+                      saturated_count: wp.array(dtype=wp.int32)):
+        """u[j] = clamp(s, u_min[j], u_max[j]); saturated[j] = 1, and counted, where a limit is active."""
+        v = s
+        sat = 0
+        if v < u_min[j]:
+            v = u_min[j]
+            sat = 1
+        if v > u_max[j]:
+            v = u_max[j]
+            sat = 1
+        u[j] = v
+        saturated[j] = sat
+        if sat != 0:
+            wp.atomic_add(saturated_count, j, 1)
+
     @kernel()
     def reduced_state(
         v: wp.array(dtype=vec3),
@@ -64,17 +82,7 @@ def controller_kernels(scalar):
         s = u0[c]
         for k in range(L.shape[1]):
             s += L[c, k] * xi[k]
-        sat = 0
-        if s < u_min[c]:
-            s = u_min[c]
-            sat = 1
-        if s > u_max[c]:
-            s = u_max[c]
-            sat = 1
-        u[c] = s
-        saturated[c] = sat
-        if sat != 0:
-            wp.atomic_add(saturated_count, c, 1)
+        write_limited(s, c, u_min, u_max, u, saturated, saturated_count)
 
     # ---- the implicit feedback's Woodbury solve on the device (warpsoft.control.feedback)
     @kernel()
@@ -202,17 +210,7 @@ def controller_kernels(scalar):
         s = u0[j]
         for k in range(L.shape[2]):
             s += L[b, c, k] * xi[b, k]
-        sat = 0
-        if s < u_min[j]:
-            s = u_min[j]
-            sat = 1
-        if s > u_max[j]:
-            s = u_max[j]
-            sat = 1
-        u[j] = s
-        saturated[j] = sat
-        if sat != 0:
-            wp.atomic_add(saturated_count, j, 1)
+        write_limited(s, j, u_min, u_max, u, saturated, saturated_count)
 
     return dict(reduced_state=reduced_state, feedback_tensions=feedback_tensions,
                 scale_free_columns=scale_free_columns, gain_dot=gain_dot, woodbury_weights=woodbury_weights,

@@ -74,34 +74,6 @@ def observer_kernels(scalar):
         nu[o] = val - y0[o] - c
 
     @kernel()
-    def observer_tensions(
-        xi: wp.array(dtype=scalar),
-        L: wp.array2d(dtype=scalar),
-        u0: wp.array(dtype=scalar),
-        u_min: wp.array(dtype=scalar),
-        u_max: wp.array(dtype=scalar),
-        u: wp.array(dtype=scalar),
-        saturated: wp.array(dtype=wp.int32),
-        saturated_count: wp.array(dtype=wp.int32),
-    ):
-        """u[c] = clamp(u0[c] + sum_k L[c, k] xi[k]); saturated[c] = 1 where a limit is active."""
-        c = wp.tid()
-        s = u0[c]
-        for k in range(L.shape[1]):
-            s += L[c, k] * xi[k]
-        sat = 0
-        if s < u_min[c]:
-            s = u_min[c]
-            sat = 1
-        if s > u_max[c]:
-            s = u_max[c]
-            sat = 1
-        u[c] = s
-        saturated[c] = sat
-        if sat != 0:
-            wp.atomic_add(saturated_count, c, 1)
-
-    @kernel()
     def observer_update(
         xi: wp.array(dtype=scalar),
         u: wp.array(dtype=scalar),
@@ -142,5 +114,5 @@ def observer_kernels(scalar):
             for o in range(y.shape[0]):
                 y_history[slot, o] = y[o]
 
-    return dict(measure_innovation=measure_innovation, observer_tensions=observer_tensions,
+    return dict(measure_innovation=measure_innovation,
                 observer_update=observer_update, observer_advance=observer_advance)

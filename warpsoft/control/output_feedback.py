@@ -33,6 +33,7 @@ import warp as wp
 
 from warpsoft.control.observer import check_observer
 from warpsoft.errors import ModelError
+from warpsoft.kernels.feedback_law import controller_kernels
 from warpsoft.kernels.observer_law import observer_kernels
 from warpsoft.sim import sensors as _sensors
 from warpsoft.sim.sensors import CableLength, Marker
@@ -123,6 +124,7 @@ class ObserverFeedback:
         self._has_noise = self.noisy and bool(np.any(self.std > 0))
         dev, S, npd = model.device, model.scalar, model.np_dtype
         self.kernels = observer_kernels(S)
+        self.tension_kernel = controller_kernels(S)["feedback_tensions"]   # u = clamp(u0 + L xi), as StateFeedback's
         arr = lambda a: wp.array(np.ascontiguousarray(a, dtype=npd), dtype=S, device=dev)  # noqa: E731
         i32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=wp.int32, device=dev)  # noqa: E731
         t = sensor_tables(simulator.sensors)
@@ -196,7 +198,7 @@ class ObserverFeedback:
             q_n, v_k, t["kind"], t["point"], t["axis"], t["seg_start"], t["seg_end"], t["nodes"], t["weights"],
             t["rest"], self.noise, self.y0, self.C_r, self.xi, self.y, self.nu])
         if self.m:
-            wp.launch(k["observer_tensions"], self.m, device=dev, inputs=[
+            wp.launch(self.tension_kernel, self.m, device=dev, inputs=[
                 self.xi, self.L, self.u0, self.u_min, self.u_max, tensions, self.saturated, self.saturated_count])
         wp.launch(k["observer_update"], self.r, device=dev, inputs=[
             self.xi, tensions, self.u0, self.nu, self.A_d, self.B_d, self.G, self.xi_next])
