@@ -3,7 +3,7 @@ simulation's device, no host round trip except the sensors' noise (a p-vector up
 
     y_k   = sensors(q_k, v_k) + noise_k                 (one thread per output)
     nu_k  = y_k - y0 - C_r xi_k                         (the innovation, same thread)
-    u_k   = clamp(u0 + L xi_k, u_min, u_max)            (one thread per cable)
+    u_k   = clamp(u0 + L xi_k, u_min, u_max)            (the state feedback's kernel, feedback_law.py)
     xi_{k+1} = A_d xi_k + B_d (u_k - u0) + G nu_k       (one thread per reduced coordinate)
 
 An output is a marker's position or velocity component (kind 0 / 1: the barycentric sum over the 4
