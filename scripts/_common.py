@@ -8,7 +8,7 @@ from their own folder, and never each other).
 - parsers of the scripts' option specs into solver objects: `guess_spec`, `gemm_specs`,
   `blas_specs`;
 - scipy references of the preconditioner studies: `cg_iterations`, `nodal_rotations`;
-- the certificates' studies: `modal_projection` (a modal basis) and `FactorCounter`;
+- the certificates' studies: `modal_projection` (a modal basis), `FactorCounter`, `timed_factorisations`;
 - the GPU floors: `copy_bandwidth` (a device-to-device copy) and `cg_iteration_bytes`.
 """
 from __future__ import annotations
@@ -212,3 +212,12 @@ def cg_iteration_bytes(solver):
         return bsr + sum(d.capacity for d in pre.stored_arrays())
     dense = [getattr(pre, name, None) for name in ("V", "W")]  # the two-level coarse space
     return bsr + sum(d.capacity for d in dense if d is not None)
+
+
+def timed_factorisations(fn, size):
+    """fn() -> (its result, wall time [s], sparse factorisations of >= `size` rows it made)."""
+    with FactorCounter(size) as fc:
+        t = time.perf_counter()
+        out = fn()
+        wall = time.perf_counter() - t
+    return out, wall, fc.count

@@ -21,19 +21,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import FactorCounter, generated_trunk, modal_projection, shared_trunk  # noqa: E402
+from _common import generated_trunk, modal_projection, shared_trunk, timed_factorisations as timed  # noqa: E402
 
 from warpsoft.cli import quiet_warp  # noqa: E402
 from warpsoft.control.design import design_controller  # noqa: E402
 from warpsoft.control.robust import ParameterBox, robust_design, scaled_model  # noqa: E402
-
-
-def timed(fn, size):
-    with FactorCounter(size) as fc:
-        t = time.perf_counter()
-        out = fn()
-        wall = time.perf_counter() - t
-    return out, wall, fc.count
 
 
 def main(argv=None):
