@@ -20,6 +20,27 @@ def controller_kernels(scalar):
     vec3 = wp.types.vector(3, scalar)
 
     @wp.func
+    def reduced_partial(v: wp.array(dtype=vec3), q: wp.array(dtype=vec3), q_eq: wp.array(dtype=vec3), h: scalar,
+                        Wv: wp.array2d(dtype=scalar), Wd: wp.array2d(dtype=scalar), base: int, k: int, c: int,
+                        chunk: int):
+        """Coordinate k of W^T (v, q + h v - q_eq) over DOF chunk c of the robot whose nodes start at `base`."""
+        n = Wv.shape[0]
+        r_v = Wv.shape[1]
+        start = c * chunk
+        end = wp.min(start + chunk, n)
+        s = scalar(0.0)
+        if k < r_v:
+            for i in range(start, end):
+                s += Wv[i, k] * v[base + i // 3][i % 3]
+        else:
+            kd = k - r_v
+            for i in range(start, end):
+                node = base + i // 3
+                a = i % 3
+                s += Wd[i, kd] * (q[node][a] + h * v[node][a] - q_eq[node][a])
+        return s
+
+    @wp.func
     def write_limited(s: scalar, j: int, u_min: wp.array(dtype=scalar), u_max: wp.array(dtype=scalar),
                       u: wp.array(dtype=scalar), saturated: wp.array(dtype=wp.int32),
                       saturated_count: wp.array(dtype=wp.int32)):
@@ -50,21 +71,7 @@ def controller_kernels(scalar):
     ):
         """xi[k] += partial dot product over one chunk of DOFs (launch dims (r, chunks))."""
         k, c = wp.tid()
-        n = Wv.shape[0]
-        r_v = Wv.shape[1]
-        start = c * chunk
-        end = wp.min(start + chunk, n)
-        s = scalar(0.0)
-        if k < r_v:
-            for i in range(start, end):
-                s += Wv[i, k] * v[i // 3][i % 3]
-        else:
-            kd = k - r_v
-            for i in range(start, end):
-                node = i // 3
-                a = i % 3
-                s += Wd[i, kd] * (q[node][a] + h * v[node][a] - q_eq[node][a])
-        wp.atomic_add(xi, k, s)
+        wp.atomic_add(xi, k, reduced_partial(v, q, q_eq, h, Wv, Wd, 0, k, c, chunk))
 
     @kernel()
     def feedback_tensions(
@@ -175,22 +182,7 @@ def controller_kernels(scalar):
         """xi[b, k] += robot b's partial dot product over one chunk of its DOFs (launch dims (B, r, chunks));
         Wv, Wd are one robot's (3 nodes x r_v, 3 nodes x r_d), robot b's nodes are b * nodes + i."""
         b, k, c = wp.tid()
-        n = Wv.shape[0]
-        r_v = Wv.shape[1]
-        start = c * chunk
-        end = wp.min(start + chunk, n)
-        base = b * nodes
-        s = scalar(0.0)
-        if k < r_v:
-            for i in range(start, end):
-                s += Wv[i, k] * v[base + i // 3][i % 3]
-        else:
-            kd = k - r_v
-            for i in range(start, end):
-                node = base + i // 3
-                a = i % 3
-                s += Wd[i, kd] * (q[node][a] + h * v[node][a] - q_eq[node][a])
-        wp.atomic_add(xi, b, k, s)
+        wp.atomic_add(xi, b, k, reduced_partial(v, q, q_eq, h, Wv, Wd, b * nodes, k, c, chunk))
 
     @kernel()
     def batch_feedback_tensions(
