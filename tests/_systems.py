@@ -303,6 +303,15 @@ def tet_beam(nx=3, ny=3, nz=8, size=(0.03, 0.03, 0.2), E=450e3, nu=0.45, rho=107
     return lin
 
 
+def dense_A_B(lin):
+    """Dense A, B of eq. (9) built from M, K, D, H with an explicit M^-1 (an independent truth, small n)."""
+    M, K, D, H = (a.toarray() for a in (lin.M, lin.K, lin.D, lin.H))
+    n = M.shape[0]
+    Mi = np.linalg.inv(M)
+    return (np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]]),
+            np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))]))
+
+
 def modal_basis(lin, r_v, r_d, dense_limit=3000):
     """Lowest modes of (K, M), M-orthonormal (Phi^T M Phi = I): V = Phi, W = M Phi (W^T V = I)."""
     k = max(r_v, r_d)

@@ -12,7 +12,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _systems import (make_proj, modal_basis, pod_like_basis, random_basis,  # noqa: E402
+from _systems import (dense_A_B, make_proj, modal_basis, pod_like_basis, random_basis,  # noqa: E402
                       random_system, spring_chain, tet_beam)
 
 from warpsoft.control import lmi
@@ -26,15 +26,6 @@ HAVE_CVXOPT = "CVXOPT" in cvxpy.installed_solvers()
 
 # ---------------------------------------------------------------------------------------------
 # independent dense truths
-def dense_A_B(lin):
-    M, K, D, H = (a.toarray() for a in (lin.M, lin.K, lin.D, lin.H))
-    n = M.shape[0]
-    Mi = np.linalg.inv(M)
-    A = np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]])
-    B = np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))])
-    return A, B
-
-
 def dense_P(lin, eps):
     M, K, D = (a.toarray() for a in (lin.M, lin.K, lin.D))
     if eps == 0:

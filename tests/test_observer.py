@@ -18,7 +18,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _systems import pod_like_basis, tet_beam  # noqa: E402
+from _systems import dense_A_B, pod_like_basis, tet_beam  # noqa: E402
 
 from warpsoft.control import observer as ob  # noqa: E402
 from warpsoft.control.design import design_controller  # noqa: E402
@@ -33,14 +33,6 @@ H_STEP = 0.01
 # ----------------------------------------------------------------------------------------------
 # dense truths
 # ----------------------------------------------------------------------------------------------
-def dense_A_B(lin):
-    M, K, D, H = (a.toarray() for a in (lin.M, lin.K, lin.D, lin.H))
-    n = M.shape[0]
-    Mi = np.linalg.inv(M)
-    return (np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]]),
-            np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))]))
-
-
 def dense_P(lin, ly):
     """P = s [[M, c M], [c M, (1 + z_k) K + c D + z_m M]] from its definition."""
     M, K, D = (a.toarray() for a in (lin.M, lin.K, lin.D))

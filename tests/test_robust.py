@@ -10,7 +10,7 @@ import pytest
 import scipy.linalg as sla
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _systems import pod_like_basis, tet_beam  # noqa: E402
+from _systems import dense_A_B, pod_like_basis, tet_beam  # noqa: E402
 
 from warpsoft.control.lyapunov import Lyapunov  # noqa: E402
 from warpsoft.control.robust import ParameterBox, certify_robust, robust_design, scaled_model  # noqa: E402
@@ -31,14 +31,6 @@ def beam_model(e=1.0, r=1.0, fa=1.0, fb=1.0):
 def nominal():
     lin = beam_model()
     return lin, pod_like_basis(lin, 3, 3)
-
-
-def dense_A_B(lin):
-    M, K, D, H = (a.toarray() for a in (lin.M, lin.K, lin.D, lin.H))
-    n = M.shape[0]
-    Mi = np.linalg.inv(M)
-    return (np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]]),
-            np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))]))
 
 
 def dense_rate_of_V(lin, L, W, P):
