@@ -21,6 +21,7 @@ that band for the last 0.5 s of the run.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 import time
@@ -34,7 +35,6 @@ from warpsoft.control.feedback import StateFeedback
 from warpsoft.control.lyapunov import Lyapunov
 from warpsoft.control.robust import ParameterBox, certify_robust, robust_design
 from warpsoft.io import metrics
-from warpsoft.robots import TRUNK_MATERIAL
 
 GAINS = ("open_loop", "nominal", "robust")
 QUICK_RESOLUTION = (2, 12)
@@ -63,19 +63,21 @@ def parser():
     return p
 
 
-def build_trunk(quick, factors=None):
-    """The trunk of warpsoft.robots.trunk_robot with its material scaled by `factors`."""
-    f = dict(young=1.0, density=1.0, rayleigh_mass=1.0, rayleigh_stiffness=1.0)
-    f.update(factors or {})
+@functools.lru_cache(maxsize=2)
+def nominal_trunk(quick):
+    """The nominal trunk of warpsoft.robots.trunk_robot (built once per process: a worker's batches scale it)."""
     mesh = ws.mesh.trunk(resolution=QUICK_RESOLUTION) if quick else ws.mesh.trunk(preset="softrobots")
-    mat = ws.Material(young=TRUNK_MATERIAL["young"] * f["young"], poisson=TRUNK_MATERIAL["poisson"],
-                      density=TRUNK_MATERIAL["density"] * f["density"])
-    return ws.trunk_robot(mesh, material=mat, rayleigh_mass=0.1 * f["rayleigh_mass"],
-                          rayleigh_stiffness=0.1 * f["rayleigh_stiffness"])
+    return ws.trunk_robot(mesh)
 
 
-def make_runner(quick, gains, Wv, Wd, free, q_eq, q_start, dt, duration, device, hold=0.5):
-    """The sweep's batched function: rows (factors + gain name) -> one metrics dict per row."""
+def build_trunk(quick, factors=None):
+    """The trunk with its material and damping scaled by `factors` (`SoftRobot.scaled`)."""
+    return nominal_trunk(quick).scaled(**(factors or {}))
+
+
+def make_runner(quick, gains, Wv, Wd, free, q_eq, q_start, dt, duration, device, hold=0.5, record_every=1):
+    """The sweep's batched function: rows (factors + gain name) -> one metrics dict per row. The
+    trajectory is sampled every `record_every` steps (the settling time's resolution)."""
 
     def run_batch(rows):
         robots = [build_trunk(quick, {k: row[k] for k in ("young", "density", "rayleigh_mass",
@@ -87,7 +89,7 @@ def make_runner(quick, gains, Wv, Wd, free, q_eq, q_start, dt, duration, device,
         fb = StateFeedback.batched(sim, layout, [gains[row["gain"]] for row in rows], Wv, Wd, free, q_eq,
                                    np.zeros(robots[0].num_cables))
         t0 = time.perf_counter()
-        tr = sim.run(duration, tensions=fb)
+        tr = sim.run(duration, tensions=fb, record_every=record_every)
         wall = time.perf_counter() - t0
         out = []
         for row, r_tr in zip(rows, layout.split(tr, robots)):
@@ -155,17 +157,7 @@ def main(argv=None):
              q_eq=lin.q0, q_start=q_start, dt=args.dt, rate=robust.certificate.rate,
              verified=robust.certificate.verified)
     n_in = args.n - args.outside
-    samples = box.sample(n_in, seed=args.seed)
-    # outside: a box twice as wide about the same centre, kept only where the sample is outside the box
-    rng_seed, outside = args.seed + 1, []
-    while len(outside) < args.outside:
-        cand = box.sample(4 * args.outside, seed=rng_seed, spread=2.0)
-        outside += [c for c in cand if not box.contains(c)][:args.outside - len(outside)]
-        rng_seed += 1
-    params = []
-    for gain in GAINS:
-        for i, f in enumerate(samples + outside):
-            params.append(dict(gain=gain, sample=i, in_box=i < n_in, **f))
+    params = monte_carlo_rows(box, n_in, args.outside, args.seed)
     gains = dict(open_loop=np.zeros_like(nominal.L), nominal=nominal.L, robust=robust.L)
     runner = make_runner(args.quick, gains, proj.Wv, proj.Wd, lin.free_dofs, lin.q0, q_start, args.dt,
                          args.duration, args.device)
@@ -184,18 +176,7 @@ def main(argv=None):
     timings["monte_carlo_s"] = time.perf_counter() - t
     table.to_csv(out / "robots.csv", index=False)
 
-    summary = {}
-    for gain in GAINS:
-        for where, sel in (("in_box", True), ("outside", False)):
-            rows = table[(table.gain == gain) & (table.in_box == sel)]
-            if not len(rows):
-                continue
-            st = rows.settling_time_s.to_numpy(float)
-            summary[f"{gain}/{where}"] = dict(
-                robots=int(len(rows)), converged=float(rows.settled.mean()),
-                settle_median_s=float(np.median(st)), settle_p90_s=float(np.percentile(st, 90)),
-                settle_max_s=float(st.max()), oscillations_median=float(np.median(rows.oscillations)),
-                errors=int(rows.error.notna().sum()))
+    summary = summarize(table)
     steps = int(round(args.duration / args.dt)) * len(params)
     result = dict(
         box=box.as_dict(), model=dict(nodes=robot.num_nodes, states=2 * lin.n, dt=args.dt, duration=args.duration,
@@ -218,6 +199,35 @@ def main(argv=None):
     print(f"robust certified rate / nominal: {result['robust_over_nominal_rate']:.2f}; "
           f"{result['robot_steps_per_s']:.0f} robot-steps/s; outputs in {out}/")
     return result
+
+
+def monte_carlo_rows(box, inside, outside, seed):
+    """The sweep's rows: `inside` factor samples in the box and `outside` ones outside it (drawn in a box
+    twice as wide about the same centre, kept where outside the box), each under every gain of GAINS."""
+    samples = box.sample(inside, seed=seed)
+    rng_seed, far = seed + 1, []
+    while len(far) < outside:
+        cand = box.sample(4 * outside, seed=rng_seed, spread=2.0)
+        far += [c for c in cand if not box.contains(c)][:outside - len(far)]
+        rng_seed += 1
+    return [dict(gain=gain, sample=i, in_box=i < inside, **f) for gain in GAINS for i, f in enumerate(samples + far)]
+
+
+def summarize(table):
+    """Per gain and inside / outside the box: robots, fraction converged, settling-time median, p90, max."""
+    summary = {}
+    for gain in GAINS:
+        for where, sel in (("in_box", True), ("outside", False)):
+            rows = table[(table.gain == gain) & (table.in_box == sel)]
+            if not len(rows):
+                continue
+            st = rows.settling_time_s.to_numpy(float)
+            summary[f"{gain}/{where}"] = dict(
+                robots=int(len(rows)), converged=float(rows.settled.mean()),
+                settle_median_s=float(np.median(st)), settle_p90_s=float(np.percentile(st, 90)),
+                settle_max_s=float(st.max()), oscillations_median=float(np.median(rows.oscillations)),
+                errors=int(rows.error.notna().sum()) if "error" in rows else 0)
+    return summary
 
 
 def plot_settling(table, path):

@@ -31,7 +31,6 @@ from _common import cg_iteration_bytes, copy_bandwidth, time_steps  # noqa: E402
 import warpsoft as ws  # noqa: E402
 from warpsoft.cli import quiet_warp  # noqa: E402
 from warpsoft.control.feedback import StateFeedback  # noqa: E402
-from warpsoft.robots import TRUNK_MATERIAL  # noqa: E402
 
 BOX = dict(young=0.2, density=0.1, rayleigh_mass=0.5, rayleigh_stiffness=0.5)
 
@@ -54,19 +53,6 @@ def save_design(path, dt):
     print(f"saved {path}: robust certified {robust.certificate.rate:.3f} 1/s (verified {robust.certificate.verified})")
 
 
-def variant(robot, f):
-    """The trunk with its material and damping scaled by the factors f (the same mesh and cables)."""
-    r = ws.SoftRobot(robot.mesh, ws.Material(young=TRUNK_MATERIAL["young"] * f["young"],
-                                             poisson=TRUNK_MATERIAL["poisson"],
-                                             density=TRUNK_MATERIAL["density"] * f["density"]),
-                     rayleigh_mass=robot.rayleigh_mass * f["rayleigh_mass"],
-                     rayleigh_stiffness=robot.rayleigh_stiffness * f["rayleigh_stiffness"],
-                     gravity=tuple(robot.gravity), mass=robot.mass_kind)
-    r.fixed_mask = robot.fixed_mask.copy()
-    r.cables = list(robot.cables)
-    return r
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
@@ -77,6 +63,11 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--settle", type=float, default=None, metavar="SECONDS",
+                    help="then release the largest B for this long under each gain (open loop, nominal, robust; "
+                         "1/16 of the robots outside the box) and tabulate the settle-time distributions")
+    ap.add_argument("--record-every", type=int, default=5, help="steps between the --settle run's samples")
+    ap.add_argument("--csv", default=None, help="write the --settle run's per-robot table here")
     a = ap.parse_args(argv)
     quiet_warp()
     if a.save_design:
@@ -95,9 +86,9 @@ def main(argv=None):
     print("| B | nodes | build [s] | ms/step | robot-steps/s | CG it/step | ms per CG it | floor per CG it [ms] |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     rows = []
-    for B in a.robots:
+    for B in (a.robots if a.steps > 0 else []):     # --steps 0: only the --settle run
         t = time.perf_counter()
-        robots = [variant(robot, f) for f in box.sample(B, seed=a.seed)]
+        robots = [robot.scaled(**f) for f in box.sample(B, seed=a.seed)]
         joined, layout = ws.batch(robots)
         sim = ws.Simulator(joined, dt=dt, device=a.device, initial_positions=layout.join([d["q_start"]] * B))
         fb = StateFeedback.batched(sim, layout, [d["L"]] * B, d["Wv"], d["Wd"], d["free"], d["q_eq"],
@@ -115,7 +106,47 @@ def main(argv=None):
         print(f"| {B} | {joined.num_nodes} | {build:.1f} | {ms:.2f} | {1e3 * B / ms:.0f} | {its:.1f} | {per_it} | "
               f"{'-' if floor is None else f'{floor:.4f}'} |", flush=True)
         del sim, fb, stepper
+    if a.settle:
+        settle(d, box, max(a.robots), a.settle, a.device, a.seed, a.record_every, a.csv)
     return rows
+
+
+def settle(d, box, B, duration, device, seed, record_every, csv):
+    """The Monte Carlo of scenes/trunk_robustness.py at B robots a gain, each gain one batch on `device`."""
+    import pandas as pd
+    scene = _scene()
+    gains = dict(open_loop=np.zeros_like(d["L"]), nominal=d["L_nominal"], robust=d["L"])
+    dt = float(d["dt"])
+    run = scene.make_runner(False, gains, d["Wv"], d["Wd"], d["free"], d["q_eq"], d["q_start"], dt, duration,
+                            device, record_every=record_every)
+    rows = scene.monte_carlo_rows(box, B - B // 16, B // 16, seed)
+    out = []
+    for gain in scene.GAINS:
+        mine = [r for r in rows if r["gain"] == gain]
+        t = time.perf_counter()
+        res = run(mine)
+        out += [dict(r, **m) for r, m in zip(mine, res)]
+        print(f"# {gain}: {len(mine)} robots x {int(round(duration / dt))} steps in {time.perf_counter() - t:.1f} s "
+              f"(simulation {res[0]['batch_wall_s']:.1f} s)", flush=True)
+    table = pd.DataFrame(out)
+    if csv:
+        table.to_csv(csv, index=False)
+    print(f"\n| gain / robots | robots | converged | settle median [s] | p90 [s] | max [s] |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for k, s in scene.summarize(table).items():
+        print(f"| {k} | {s['robots']} | {s['converged']:.1%} | {s['settle_median_s']:.2f} | {s['settle_p90_s']:.2f} | "
+              f"{s['settle_max_s']:.2f} |")
+    return table
+
+
+def _scene():
+    """scenes/trunk_robustness.py as a module (its runner, rows and summary)."""
+    import importlib.util
+    path = Path(__file__).resolve().parent.parent / "scenes" / "trunk_robustness.py"
+    spec = importlib.util.spec_from_file_location("trunk_robustness", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 class _FeedbackSteps:

@@ -218,6 +218,31 @@ class SoftRobot:
         with Gaussian noise of `noise_std` [m] in simulation. See `warpsoft.sim.sensors.CableLength`."""
         return self.add_sensor(CableLength(name, cable_name, noise_std))
 
+    def scaled(self, *, young=1.0, density=1.0, rayleigh_mass=1.0, rayleigh_stiffness=1.0) -> "SoftRobot":
+        """A new robot with its Young's modulus, density and Rayleigh a, b multiplied by these factors
+        [-] (per-element values keep their pattern), and the same mesh, supports, cables and sensors:
+        one member of a `ParameterBox` (warpsoft.control.robust, whose `sample` and `vertices` give
+        these keywords), without rebuilding the mesh or re-embedding the cables. With mass="uniform"
+        the total mass scales with the density factor. The new robot is not frozen."""
+        f = dict(young=young, density=density, rayleigh_mass=rayleigh_mass, rayleigh_stiffness=rayleigh_stiffness)
+        for k, v in f.items():
+            if not (np.isfinite(v) and v > 0):
+                raise ModelError(f"SoftRobot.scaled: the factor {k}={v!r} must be a finite value > 0")
+        if not self.uniform_rayleigh:
+            raise ModelError("SoftRobot.scaled: this robot was joined by warpsoft.batch from robots of different "
+                             "damping; scale the robots before joining them")
+        mat = self.material
+        new = SoftRobot(self.mesh, Material(young=np.asarray(mat.young) * young, poisson=mat.poisson,
+                                            density=np.asarray(mat.density) * density),
+                        rayleigh_mass=self.rayleigh_mass * rayleigh_mass,
+                        rayleigh_stiffness=self.rayleigh_stiffness * rayleigh_stiffness, gravity=tuple(self.gravity),
+                        mass=self.mass_kind, polar_iterations=self.polar_iterations,
+                        total_mass=None if self.total_mass is None else self.total_mass * density)
+        new.fixed_mask = self.fixed_mask.copy()
+        new.cables = list(self.cables)      # embeddings of the rest shape: independent of the material
+        new.sensors = list(self.sensors)
+        return new
+
     # --------------------------------------------------------------- properties
     @property
     def num_nodes(self) -> int:
