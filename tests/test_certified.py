@@ -225,3 +225,25 @@ def test_the_sampled_rate_of_a_continuous_rate_below_minus_one_over_dt_is_minus_
     assert sampled.sampled_rate(-100.0, 0.01) == -math.inf
     assert sampled.sampled_rate(-150.0, 0.01) == -math.inf
     assert sampled.sampled_rate(sampled.continuous_rate(3.0, 0.01), 0.01) == pytest.approx(3.0, rel=1e-12)
+
+
+def test_the_sampled_test_through_the_schur_complement_equals_the_4n_factorisation(beam):
+    """SampledCondition.test factors Psi_0' through its 2n Schur complement h Phi(lambda'); the same
+    reduced test with the 4n matrix factored directly is the second formulation: the same inertia,
+    verdict and S (the small LMI's data) at rates below, near and above the largest certified one."""
+    lin, proj = beam
+    ly = Lyapunov(3.9, 1.4, -0.08)
+    cond = sampled.sampled_condition(lin, ly, H_STEP, proj.W)
+    lo, hi, _ = sampled.sampled_max_decay(lin, proj.W, ly, H_STEP, sampled.sampled_open_loop_decay(lin, ly, H_STEP))
+    for lam in (0.5 * lo, lo, hi, 1.5 * hi):
+        a = cond.test(lam)
+        b = lmi.reduced_test_phi(cond.phi(lam), cond.N1, cond.N2, lam=lam)
+        assert (a.feasible, a.cond_i, a.cond_ii, a.pos_phi, a.pos_R) == (b.feasible, b.cond_i, b.cond_ii, b.pos_phi,
+                                                                          b.pos_R), lam
+        if b.S_hat is not None:
+            np.testing.assert_allclose(a.S_hat, b.S_hat, rtol=1e-6, atol=1e-9 * np.abs(b.S_hat).max())
+    # the Schur factorisation's solve is Psi_0'^-1 (in the scaled coordinates)
+    f = cond.factor(lo)
+    x = np.random.default_rng(0).standard_normal(f.size)
+    np.testing.assert_allclose(f.matrix @ f.solve(x), x, rtol=0, atol=1e-8 * np.abs(x).max())
+    assert lo < hi and cond.test(lo).feasible and not cond.test(hi).feasible

@@ -152,6 +152,58 @@ def test_pencil_eigs_sparse_path_matches_dense():
     np.testing.assert_allclose(w_sparse, w_dense, rtol=1e-7)
 
 
+def test_open_loop_bracket_on_the_sparse_path_is_proved_below_the_dense_rate():
+    """The sparse path (a P_c+ member with z != 0: the shifted pencil factored by LDL^T) proves a rate
+    just below the dense mu_1, in one or two factorisations after the pencil's."""
+    from warpsoft.control.lyapunov import Lyapunov
+    lin = tet_beam(2, 2, 16, size=(0.02, 0.02, 0.16), m=2)
+    ly = Lyapunov(c=3.0, z_m=20.0, z_k=-0.3)
+    mu1 = sla.eigh(-lmi.sym_PA(lin, ly).toarray(), lmi.lyapunov_matrix(lin, ly).toarray(), eigvals_only=True)[0]
+    w, X, err = lmi.pencil_eigs(lin, ly, 2, dense_max=0, vectors=True)
+    assert w[0] == pytest.approx(mu1, rel=1e-8) and np.isfinite(err)
+    calls = []
+    orig = lmi.is_positive_definite
+
+    def counted(A, **kw):
+        calls.append(kw.get("shift_rel"))
+        return orig(A, **kw)
+    lmi.is_positive_definite = counted
+    try:
+        lo, hi = lmi._open_loop_bracket(lin, ly, 1e-6, mu_est=float(w[0]), x_est=X[:, 0], err_est=err)
+    finally:
+        lmi.is_positive_definite = orig
+    assert lo <= mu1 <= hi and lo == pytest.approx(mu1, rel=1e-4)
+    assert len(calls) <= 2
+    # the definition, densely: -(sym(P A) + lo P) > 0
+    assert np.linalg.eigvalsh(-(lmi.sym_PA(lin, ly) + lo * lmi.lyapunov_matrix(lin, ly)).toarray()).min() > 0
+
+
+@pytest.mark.parametrize("t, kind", [(0.37, "linear"), (0.9, "pole"), (0.5, "undefined_above")])
+def test_threshold_brackets_a_known_threshold_in_fewer_probes_than_bisection(t, kind):
+    """lmi.threshold on tests whose threshold t is known: a linear margin, one that blows up past t
+    (like the reduced test's S near a pencil eigenvalue), one that is missing above t (condition (i)
+    failing there). The bracket holds t, is at most tol wide, and the test passes/fails at its ends."""
+    probes = []
+
+    def test(x):
+        probes.append(x)
+        ok = x < t
+        if kind == "linear":
+            f = x - t
+        elif kind == "pole":
+            f = (x - t) / max(1.0 - x, 1e-3) ** 3
+        else:
+            f = (x - t) if ok else None
+        return ok, f
+
+    tol = 1e-4
+    lo, hi = lmi.threshold(test, 0.0, 1.0, tol, f_lo=test(0.0)[1], f_hi=test(1.0)[1])
+    assert lo < t <= hi and hi - lo <= tol
+    assert lo in probes and hi in probes
+    bisection = int(np.ceil(np.log2(1.0 / tol)))        # 14 probes
+    assert len(probes) - 2 < bisection
+
+
 @pytest.mark.parametrize("idx", FULL_CASES)
 def test_reduced_and_full_lmi_agree_on_max_decay_and_feasibility(idx):
     name, lin, proj, eps = SYSTEMS[idx] if idx < len(SYSTEMS) else _chain240()

@@ -306,7 +306,8 @@ def open_loop_decay(lin, eps=None, *, family="P_c+", dt=None, lyapunov=None):
 
 
 # ----------------------------------------------------------------------------------------------
-def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, *, dt=None, dense=False):
+def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, *, dt=None, dense=False,
+            shift_rel=None):
     """Independent full-order check of a given gain; returns a :class:`Certificate` (no raise).
 
     lyapunov: a :class:`Lyapunov` member, "extended" with the paper's ``eps``, or "energy".
@@ -315,6 +316,9 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
     V(x_{k+1}) <= e^{-(decay + margin) dt} V(x_k) (``sampled.check_sampled``).
     energy: K > 0, L_d = 0 and 2(1 - margin) D - sym(H^T L_v Wv^T) > 0 (``lmi.check_energy``);
     decay must be 0. ``dense=True``: also the dense cross-check at any size (2n x 2n in memory).
+    shift_rel: the first shift of the rigorous definiteness test (unit-diagonal units; default 1e-9),
+    e.g. 4x the backward-error bound of an earlier factorisation of a like matrix: the test must
+    shift by more than its bound and refactors once where the first shift is too small.
     """
     Wv = np.asarray(proj.Wv, float)
     L = np.atleast_2d(np.asarray(L, float))
@@ -356,7 +360,8 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
                 "V' has no d-d term.")), None, lyap.as_dict())
     rate = decay + margin
     if dt is None:
-        chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, decay, margin, dense_max=dense_max)
+        chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, decay, margin, dense_max=dense_max,
+                                 shift_rel=shift_rel)
         statement = (f"{lyap.describe()}: V' <= -{rate:.6g} V along the full-order linear closed loop; the state "
                      f"norm decays at {rate / 2:.6g} 1/s")
         kind = "extended (37)"
@@ -365,11 +370,13 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
             # L = 0: Psi_0 < 0 is exactly the continuous condition at lambda' = (e^{lambda dt} - 1) / dt
             # ((P - dt sym(P A))^-1 P has the eigenvalues 1 / (1 + dt mu_i)), decided on 2n states
             lam_c = sampled.continuous_rate(rate, float(dt))
-            chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, lam_c, 0.0, dense_max=dense_max)
+            chk = lmi.check_extended(lin, lmi._W_of(proj), L, lyap, lam_c, 0.0, dense_max=dense_max,
+                                     shift_rel=shift_rel)
             chk.method = (f"L = 0: the sampled condition at {rate:.6g} is the continuous one at "
                           f"(e^(lambda dt) - 1)/dt = {lam_c:.6g}; " + chk.method)
         else:
-            chk = sampled.check_sampled(lin, lmi._W_of(proj), L, lyap, float(dt), decay, margin, dense_max=dense_max)
+            chk = sampled.check_sampled(lin, lmi._W_of(proj), L, lyap, float(dt), decay, margin, dense_max=dense_max,
+                                        shift_rel=shift_rel)
         statement = (f"{lyap.describe()}: V(x_(k+1)) <= exp(-{rate:.6g} * {float(dt):g}) V(x_k) along the full-order "
                      "linearised implicit-Euler loop with u_k = u0 + L W^T x_k held over each step")
         kind = "sampled"
@@ -528,7 +535,8 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
     # lambda*: the largest certified rate with this P, bracketed exactly
     t1 = time.perf_counter()
     est = info.get("lyapunov_choice", {}).get("surrogate_rate")
-    mu1, lam_star, lam_up, cond, md, info["max_decay"] = _largest_rate(lin, W, lyap, dt, method, rtol, est)
+    est_ol = info.get("lyapunov_choice", {}).get("surrogate_open_loop_rate")
+    mu1, lam_star, lam_up, cond, md, info["max_decay"] = _largest_rate(lin, W, lyap, dt, method, rtol, est, est_ol)
     if "lyapunov_choice" in info and lam_star <= max(mu1, 0.0) * (1 + 1e-9):
         # the surrogate misjudged what feedback adds with this member: take the member with the best
         # open-loop rate instead (its lambda* is at least its certified open-loop rate)
@@ -546,7 +554,8 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
     base = mu1 if (backoff_from == "open_loop" and lam_star > mu1 and mu1 > 0) else 0.0
     if dt is None and method == "reduced" and (lam_up - lam_star) > 0.02 * (lam_star - base):
         # the bracket of lambda* must be narrow against the span the design works in
-        md = lmi.max_decay(lin, W, lyap, rtol=0.01 * (lam_star - base) / lam_star, mus=md.mus)
+        md = lmi.max_decay(lin, W, lyap, rtol=0.01 * (lam_star - base) / lam_star, mus=md.mus,
+                           open_loop=(md.open_loop, md.open_loop_upper))
         lam_star, lam_up = md.lower, md.upper
         info["max_decay"].update(lower=md.lower, upper=md.upper, refined=True)
     if decay == "max":
@@ -565,6 +574,7 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
         raise LMIInfeasible(msg)
     t2 = time.perf_counter()
     backoffs = [backoff] + ([b for b in FALLBACK_BACKOFFS if b < backoff] if decay == "max" else [])
+    shift = None
     for k, bo in enumerate(backoffs):
         if k:                                   # the check did not decide: back off further
             lam_c = base + bo * span
@@ -574,7 +584,10 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
         info["design"] = dinfo
         info["time_design_s"] = time.perf_counter() - t2
         t3 = time.perf_counter()
-        cert = certify(lin, proj, L, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
+        if shift is None and test is not None and np.isfinite(test.details.get("err", np.nan)):
+            shift = max(1e-9, 4.4 * test.details["err"])    # the check's matrix is like the test's Phi
+        cert = certify(lin, proj, L, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense, shift_rel=shift)
+        shift = _next_shift(cert, shift)
         if not cert.verified and method == "reduced" and objective != "deepest":
             # the objective's gain sits at the certified set's edge, where the full-order matrix's margin
             # can be below what the check's backward-error bound resolves: move towards the set's deepest
@@ -584,7 +597,9 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
                 Lb = (1.0 - b) * L + b * L_deep
                 if gain_bound is not None and np.linalg.norm(Lb, 2) > gain_bound * (1 + 1e-9):
                     continue
-                cert = certify(lin, proj, Lb, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense)
+                cert = certify(lin, proj, Lb, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense,
+                               shift_rel=shift)
+                shift = _next_shift(cert, shift)
                 if cert.verified:
                     L = Lb
                     info["design"]["blend_towards_deepest"] = b
@@ -602,17 +617,25 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
                               "extended", _jsonable(info)), lin)
 
 
-def _largest_rate(lin, W, lyap, dt, method, rtol, estimate=None):
+def _next_shift(cert, shift):
+    """The first shift for the next check: 1.5x the last check's backward-error bound where known (the
+    next check's matrix differs only in the low-rank feedback term, and its bound by about 1%). The
+    test needs only bound < shift; a larger shift than that costs resolution."""
+    err = cert.details.get("backward_error_bound")
+    return max(1e-9, 1.5 * err) if err is not None and np.isfinite(err) else shift
+
+
+def _largest_rate(lin, W, lyap, dt, method, rtol, estimate=None, open_loop_estimate=None):
     """lambda* with this member: (mu1, lower, upper, sampled condition or None, lmi.MaxDecay or None,
     its record). mu1 is the open loop's certified rate; the bracket [lower, upper] of lambda* is
     exact for method "reduced" (continuous or sampled at dt), the SDP's value for "full"."""
     if dt is not None:
-        mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt)
+        mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt, estimate=open_loop_estimate)
         cond = sampled.sampled_condition(lin, lyap, dt, W)
         lo, hi, hist = sampled.sampled_max_decay(lin, W, lyap, dt, mu1, estimate=estimate, rtol=rtol, cond=cond)
         return mu1, lo, hi, cond, None, dict(lower=lo, upper=hi, tests=len(hist))
     if method == "reduced":
-        md = lmi.max_decay(lin, W, lyap, rtol=rtol)
+        md = lmi.max_decay(lin, W, lyap, rtol=rtol, estimate=estimate, open_loop_estimate=open_loop_estimate)
         return (md.open_loop, md.lower, md.upper, None, md,
                 dict(lower=md.lower, upper=md.upper, tests=len(md.history), pencil_eigs=md.mus.tolist()))
     mu1 = lmi.open_loop_decay(lin, lyap)

@@ -231,9 +231,9 @@ def pd_plus_lowrank(A0, N, C0, shift_rel=1e-9, drop_rel=1e-13, **kw):
         U = Nh @ Q[:, keep]
         pos, neg, zero, w = lowrank_inertia(f, U, np.diag(th[keep]))
         err = f.err + dropped
-        if err < shift or 4 * err > 1e-5:
+        if err < shift or 2 * err > 1e-5:
             break
-        shift = 4 * err
+        shift = 2 * err           # bound < shift is all the test needs; a larger shift costs resolution
     ok = (pos == f.size) and neg == 0 and zero == 0 and err < shift
     details = dict(size=f.size, shift=shift, backward_error_bound=err, pivots_pos=f.pos,
                    pivots_neg=f.neg, rank_of_feedback_term=int(keep.sum()),
@@ -286,9 +286,9 @@ def pd_minus_feedback(A0, G, F, L, shift_rel=1e-9, lift=None, **kw):
             U, C = Gn[:, :0], np.zeros((0, 0))
         pos, neg, zero, w = lowrank_inertia(f, U, C)
         err = f.err
-        if err < shift or 4 * err > 1e-5:
+        if err < shift or 2 * err > 1e-5:
             break
-        shift = 4 * err
+        shift = 2 * err           # bound < shift is all the test needs; a larger shift costs resolution
     ok = (pos == f.size) and neg == 0 and zero == 0 and err < shift
     details = dict(size=f.size, shift=shift, backward_error_bound=err, pivots_pos=f.pos,
                    pivots_neg=f.neg, border=int(U.shape[1]), lift=bool(lift),

@@ -143,87 +143,169 @@ def _block_pd_solver(lin, p):
     return solve
 
 
-def pencil_eigs(lin, eps, k, dense_max=400):
-    """The k smallest generalised eigenvalues mu of (-sym(P A), P) (estimates, ascending).
+def pencil_eigs(lin, eps, k, dense_max=400, vectors=False, estimate=None):
+    """The k smallest generalised eigenvalues mu of (-sym(P A), P) (estimates, ascending), and with
+    ``vectors`` their eigenvectors (2n x k, columns in the same order) and the backward-error bound
+    of the shift's factorisation (unit-diagonal units; nan where none was made): (mu, X, err).
 
     pos(Phi(lambda)) = #{mu < lambda}. Dense for 2n <= dense_max, else shift-invert Lanczos
-    (eigsh) around a shift sigma0 < mu_1 (sigma0 = 0 when -sym(P A) > 0, checked exactly).
+    (eigsh) around a shift sigma0 < mu_1: sigma0 = 0 when -sym(P A) > 0 (checked exactly), else the
+    first of a decreasing sequence at which -Phi(sigma0) > 0 (an LDL^T each, whose factors then
+    serve the shift-invert solves), starting below `estimate` (an estimate of mu_1, e.g. the modal
+    surrogate's) where one is given, else at -1.
     """
     P = lyapunov_matrix(lin, eps).tocsc()
     A = (-sym_PA(lin, eps)).tocsc()
     n2 = P.shape[0]
     k = int(min(k, n2 - 2))
     if n2 <= dense_max:
-        w = sla.eigh(A.toarray(), P.toarray(), eigvals_only=True)
-        return np.sort(w)[:k]
+        w, V = sla.eigh(A.toarray(), P.toarray())
+        order = np.argsort(w)[:k]
+        return (w[order], V[:, order], float("nan")) if vectors else w[order]
     solve = _block_pd_solver(lin, eps)
-    sigma = 0.0
+    sigma, err = 0.0, float("nan")
     if solve is None:
         # find sigma0 < mu_1 by exact PD tests of -Phi(sigma0), decreasing sigma0
         sigma = -1.0
+        if estimate is not None and np.isfinite(estimate):
+            sigma = 0.8 * float(estimate) if estimate > 0 else 1.25 * float(estimate) - 1.0
         for _ in range(60):
-            if is_positive_definite(A - sigma * P, rigorous=False)[0]:
+            pd, f = is_positive_definite(A - sigma * P, rigorous=False)
+            if pd:
                 break
-            sigma *= 4.0
-        lu = spla.splu((A - sigma * P).tocsc())
-        solve = lu.solve
+            sigma = 4.0 * sigma if sigma < -0.5 else -1.0
+        sc, err = f.scale, f.err
+        solve = lambda b: sc * f.solve(sc * b)     # (A - sigma P)^-1 from the same LDL^T
     op = spla.LinearOperator((n2, n2), matvec=solve, dtype=float)
     v0 = np.random.default_rng(0).standard_normal(n2)   # deterministic start vector
-    w = spla.eigsh(A, k=k, M=P, sigma=sigma, which="LM", OPinv=op, return_eigenvectors=False,
-                   tol=1e-10, v0=v0)
-    return np.sort(w)
+    if not vectors:
+        return np.sort(spla.eigsh(A, k=k, M=P, sigma=sigma, which="LM", OPinv=op, return_eigenvectors=False,
+                                  tol=1e-10, v0=v0))
+    w, V = spla.eigsh(A, k=k, M=P, sigma=sigma, which="LM", OPinv=op, tol=1e-10, v0=v0)
+    order = np.argsort(w)
+    return w[order], V[:, order], float(err)
 
 
-def open_loop_decay(lin, p, rtol=1e-6):
+def open_loop_decay(lin, p, rtol=1e-6, estimate=None):
     """The largest rate lambda that L = 0 certifies with V = x^T P x (eq. 34, 37 for P_eps).
 
     mu_1 = sup{lambda : sym(P A) + lambda P < 0}, the smallest generalised eigenvalue of
-    (-sym(P A), P). Estimated by :func:`pencil_eigs` and then bracketed exactly:
-    -Phi(mu_1 (1 - rtol)) > 0 is proved by a positive-pivot factorisation and
-    -Phi(mu_1 (1 + rtol)) > 0 is refuted (bisection if the estimate is off). Returns the
-    proved lower end. lambda is the rate of V; the state norm decays at lambda / 2.
+    (-sym(P A), P). Estimated by :func:`pencil_eigs` (an eigenvalue of the pencil, so at or
+    above mu_1) and then proved from below: -Phi(lambda) > 0 by a rigorous positive-pivot
+    factorisation at lambda = mu_1 (1 - rtol), or, where the factorisation's error bound does not
+    resolve that, as close below as it does (:func:`_open_loop_bracket`). Returns the proved rate. lambda is the rate of V; the state norm decays at lambda / 2.
     The energy (eq. 31, eps = 0): returns 0.0 (the d-d block of V' is identically zero).
     """
     lyap = as_lyapunov(p)
     if lyap.is_energy:
         return 0.0
     check_lyapunov(lin, lyap)
-    return _open_loop_bracket(lin, lyap, rtol)[0]
+    return _open_loop_bracket(lin, lyap, rtol, estimate=estimate)[0]
 
 
-def _open_loop_bracket(lin, p, rtol, mu_est=None):
+def _open_loop_bracket(lin, p, rtol, mu_est=None, x_est=None, grow=4.0, max_probes=30, estimate=None,
+                       err_est=float("nan")):
+    """(lo, hi): -Phi(lo) > 0 proved (rigorous positive-definiteness test), hi = mu_est (1 + rtol) an
+    upper end of mu_1 from the pencil's eigenvalue estimate (a computed eigenvalue of the pencil, so
+    never below mu_1 up to its tolerance), not a proof.
+
+    The proof's resolution is finite: -Phi(lambda), scaled to unit diagonal, must exceed the
+    factorisation's backward-error bound, which for a stiff model needs lambda a fraction of a
+    percent below mu_1. So the first probe is mu_est (1 - rtol); where it is not proved, the next
+    probe backs off to where the scaled matrix's smallest eigenvalue, (mu_1 - lambda) g with g the
+    Rayleigh quotient of the scaled P along mu_1's eigenvector x_est, clears twice the test's shift
+    plus the failed factorisation's error bound, and by `grow` times the last step beyond that. One to
+    three factorisations instead of a bisection to rtol. The first probe already backs off by the
+    error bound `err_est` of a like factorisation (the pencil's shift's) where it is known.
+    `estimate`: a rough mu_1 (the modal surrogate's) for the pencil's shift."""
     if mu_est is None:
-        mu_est = float(pencil_eigs(lin, p, 1)[0])
+        w, X, err_est = pencil_eigs(lin, p, 1, vectors=True, estimate=estimate)
+        mu_est, x_est = float(w[0]), X[:, 0]
     SPA, P = sym_PA(lin, p), lyapunov_matrix(lin, p)
-    # rigorous: an all-positive-pivot factorisation of a nearly singular indefinite matrix is not
-    # evidence by itself (its growth can hide a negative eigenvalue); the bound must be below the shift
-    return bracket(lambda lam: is_positive_definite(-(SPA + lam * P), rigorous=True)[0], mu_est, rtol)
+    scale = max(abs(mu_est), 1e-12)
+    hi = mu_est + rtol * scale
+    g = 0.0                                      # without the eigenvector: geometric back-off only
+    if x_est is not None:
+        x = np.asarray(x_est, float).ravel()
+        s = 1.0 / np.sqrt(np.maximum(np.abs((SPA + mu_est * P).diagonal()), 1e-300))
+        xh = x / s                               # the eigenvector in the unit-diagonal coordinates
+        g = float(x @ (P @ x)) / max(float(xh @ xh), 1e-300)
+    delta, shift = rtol * scale, 1e-9
+    if np.isfinite(err_est):
+        # the pencil's shift was factored with the same sparsity: its error bound predicts this one's
+        shift = max(shift, 4.4 * err_est)
+        if g > 0:
+            delta = max(delta, 2.0 * (shift + err_est) / g)
+    for _ in range(max_probes):
+        lo = mu_est - delta
+        # rigorous: an all-positive-pivot factorisation of a nearly singular indefinite matrix is not
+        # evidence by itself (its growth can hide a negative eigenvalue); the bound must be below the shift
+        ok, f = is_positive_definite(-(SPA + lo * P), rigorous=True, shift_rel=shift)
+        if ok:
+            return lo, hi
+        shift = max(shift, 4.4 * f.err)
+        need = 2.0 * (shift + f.err) / g if g > 0 else 0.0
+        delta = max(grow * delta, need) if need <= delta else need
+    raise Undecided(f"the open-loop rate of {as_lyapunov(p).describe()}: no rate up to {delta:.3g} below the "
+                    f"pencil's estimate {mu_est:.6g} was proved (-Phi(lambda) > 0)")
 
 
-def bracket(holds, est, rtol):
-    """(lo, hi) with holds(lo) and not holds(hi), hi - lo <= 2 rtol |est|, for a predicate that
-    holds below a threshold and fails above it, starting from the estimate `est` of the threshold
-    (expanding geometrically when the estimate is off)."""
-    h = rtol * max(abs(est), 1e-12)
-    lo, hi = est - h, est + h
-    if not holds(lo):
-        hi = lo
-        step = max(abs(est), 1.0)
-        lo = hi - step
-        while not holds(lo):
-            hi, step = lo, 2 * step
-            lo = hi - step
-    elif holds(hi):
-        lo = hi
-        step = max(abs(est), 1.0) * 1e-3
-        hi = lo + step
-        while holds(hi):
-            lo, step = hi, 2 * step
-            hi = lo + step
-    while hi - lo > 2 * h:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if holds(mid) else (lo, mid)
-    return lo, hi
+def threshold(test, lo, hi, tol, f_lo=None, f_hi=None, est=None):
+    """Bracket the threshold of a test that passes below it and fails above it to width `tol`:
+    returns (lo, hi), the test passing at lo and failing at hi (given so on entry).
+
+    test(lam) -> (passes, margin): margin a continuous measure that is negative where the test
+    passes, or None where it is not defined. Brent's method (scipy's brentq: inverse quadratic
+    interpolation safeguarded by bisection) on asinh(margin / s), s the first passing margin's size (a
+    log-like scale: the margin can grow by orders of magnitude past the threshold); where a margin is missing, the probe
+    counts as a large positive one (a failing test), and where it disagrees with the test's verdict
+    the verdict decides. The bracket returned is the largest passing and the smallest failing
+    probe. `est` (inside the bracket) is probed first to narrow the bracket Brent starts from."""
+    from scipy.optimize import brentq
+
+    # margins are compressed by asinh(f / s), s the first one's size: a margin blows up towards a pencil
+    # eigenvalue (the reduction's S = R^-1), which would stall the interpolation on the other side
+    sc = [abs(f_lo) if f_lo is not None and f_lo < 0 else None]
+    big = [40.0]
+    ends = {"lo": lo, "hi": hi}
+
+    def squash(f):
+        if sc[0] is None and f < 0:
+            sc[0] = -f
+        if sc[0] is None:                  # no passing margin yet to scale by: a failing one counts as large
+            return big[0]
+        return float(np.arcsinh(f / sc[0]))
+
+    def probe(x):
+        ok, f = test(x)
+        if ok:
+            ends["lo"] = max(ends["lo"], x)
+        else:
+            ends["hi"] = min(ends["hi"], x)
+        if f is None or (f < 0) != ok:
+            return -big[0] if ok else big[0]
+        return squash(f)
+
+    if est is not None and lo < est < hi and hi - lo > tol:
+        g = probe(est)
+        if g < 0:
+            lo, f_lo = est, g
+        else:
+            hi, f_hi = est, g
+    if hi - lo <= tol:
+        return ends["lo"], ends["hi"]
+    a = squash(f_lo) if f_lo is not None and f_lo < 0 else -big[0]
+    b = squash(f_hi) if f_hi is not None and f_hi > 0 else big[0]
+    vals = {lo: a, hi: b}
+    try:
+        brentq(lambda x: vals[x] if x in vals else probe(x), lo, hi, xtol=tol / 2, rtol=4 * np.finfo(float).eps,
+               maxiter=200)
+    except RuntimeError:
+        pass
+    # Brent stops on its own estimate; close the bracket to tol by bisection where it is still wider
+    while ends["hi"] - ends["lo"] > tol:
+        probe(0.5 * (ends["lo"] + ends["hi"]))
+    return ends["lo"], ends["hi"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -267,11 +349,13 @@ def _normalised_N(f, G, F):
     return Nh, sG, sF
 
 
-def reduced_test_phi(Phi, G, F, lam=float("nan"), rel_tol=None, **kw):
-    """The exact test of Phi + G L F^T + F L^T G^T < 0 for some L (conditions (i), (ii))."""
+def reduced_test_phi(Phi, G, F, lam=float("nan"), rel_tol=None, factorization=None, **kw):
+    """The exact test of Phi + G L F^T + F L^T G^T < 0 for some L (conditions (i), (ii)).
+    `factorization`: a :class:`Factorization` of Phi made otherwise (e.g. through a Schur
+    complement, warpsoft.control.sampled), used instead of factoring Phi (which may then be None)."""
     m, r = G.shape[1], F.shape[1]
     try:
-        f = factor_symmetric(Phi, **kw)
+        f = factorization if factorization is not None else factor_symmetric(Phi, **kw)
     except Undecided as e:
         return ReducedTest(lam, False, False, False, -1, -1, None, None, None, m, r,
                            f"undecided: {e}")
@@ -320,6 +404,14 @@ def reduced_test(lin, W, p, lam, **kw):
                             lam=lam, **kw)
 
 
+def _margin(t):
+    """The reduced test's continuous margin: max eig of S_11, S_22 (negative where feasible), or None
+    where condition (i) fails (S is not the reduction's there)."""
+    if not t.cond_i or "S11_max_eig" not in t.details:
+        return None
+    return max(t.details["S11_max_eig"], t.details["S22_max_eig"])
+
+
 @dataclass
 class MaxDecay:
     """lambda* = sup of the certified rates: lower <= lambda* <= upper; lower is certified."""
@@ -329,27 +421,36 @@ class MaxDecay:
     open_loop: float
     mus: np.ndarray
     history: list
+    open_loop_upper: float = float("nan")
 
     @property
     def lam(self):
         return self.lower
 
 
-def max_decay(lin, W, eps, rtol=1e-4, mus=None):
+def max_decay(lin, W, eps, rtol=1e-4, mus=None, open_loop=None, estimate=None, open_loop_estimate=None):
     """The largest rate lambda* that any gain L certifies with P_eps fixed (exact bisection).
 
     All lambda < mu_1 are feasible (L = 0, proved by a factorisation in
     :func:`open_loop_decay`); lambda >= mu_{min(m,r)+1} is impossible. The first probe is just
     above mu_1 (where lambda* usually sits: the gain barely moves the certified rate), then
-    bisection with the exact test :func:`reduced_test` to relative width rtol.
+    :func:`threshold` on the exact test :func:`reduced_test` to relative width rtol (its margin: the
+    largest eigenvalue of the reduction's S_11 and S_22 blocks, negative where feasible), from
+    `estimate` (e.g. the modal surrogate's lambda*) when it is given. `open_loop`: mu_1's bracket
+    (lo, hi) when it is already proved (a refinement of an earlier result); `open_loop_estimate`: a
+    rough mu_1 for the pencil's shift (:func:`pencil_eigs`).
     """
     W = np.asarray(W, float)
     m = system_matrices(lin)[3].shape[0]
     r = W.shape[1]
     k = min(m, r) + 1
+    x1, err1 = None, float("nan")
     if mus is None:
-        mus = pencil_eigs(lin, eps, k + 1)
-    mu1_lo, mu1_hi = _open_loop_bracket(lin, eps, min(rtol, 1e-6), mu_est=float(mus[0]))
+        mus, X, err1 = pencil_eigs(lin, eps, k + 1, vectors=True, estimate=open_loop_estimate)
+        x1 = X[:, 0]
+    if open_loop is None:
+        open_loop = _open_loop_bracket(lin, eps, min(rtol, 1e-6), mu_est=float(mus[0]), x_est=x1, err_est=err1)
+    mu1_lo, mu1_hi = open_loop
     mus = np.array(mus, float)
     mus[0] = 0.5 * (mu1_lo + mu1_hi)
     scale = max(abs(mus[0]), 1e-12)
@@ -362,27 +463,30 @@ def max_decay(lin, W, eps, rtol=1e-4, mus=None):
                 lam = mu + 2e-8 * scale
         t = reduced_test(lin, W, eps, lam)
         history.append((lam, t.feasible, t.reason))
-        return t.feasible
+        return t.feasible, _margin(t)
 
-    lo = mu1_lo
+    lo, f_lo, f_hi = mu1_lo, None, None
     hi = float(mus[k - 1]) if len(mus) >= k else np.inf
     probe = mu1_hi + max(rtol, 1e-7) * scale
     if not np.isfinite(hi) or probe < hi:
-        if not test(probe):
-            hi = probe
+        ok, f = test(probe)
+        if not ok:
+            hi, f_hi = probe, f
         else:
-            lo = probe
+            lo, f_lo = probe, f
+            # a computed mu_k is an eigenvalue of the pencil, so at or above the true one: no gain certifies
+            # it and it needs no test; without one, expand until a probe fails
             if not np.isfinite(hi):
                 hi = lo + scale
-            while test(hi):            # the estimate of mu_k was off: expand
-                lo, hi = hi, hi + 2 * (hi - lo)
-    while hi - lo > rtol * max(abs(lo), scale):
-        mid = 0.5 * (lo + hi)
-        if test(mid):
-            lo = mid
-        else:
-            hi = mid
-    return MaxDecay(float(lo), float(hi), float(mu1_lo), mus, history)
+                while True:
+                    ok, f = test(hi)
+                    if not ok:
+                        f_hi = f
+                        break
+                    lo, hi, f_lo = hi, hi + 2 * (hi - lo), f
+    lo, hi = threshold(test, lo, hi, rtol * max(abs(lo), scale), f_lo, f_hi,
+                       est=estimate if estimate is not None and estimate > lo else None)
+    return MaxDecay(float(lo), float(hi), float(mu1_lo), mus, history, float(mu1_hi))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -445,7 +549,8 @@ def solve_gain_lmi(S_hat, m, r, to_true, objective="min_gain", target_hat=None, 
     try:
         prob.solve(solver=solver)
     except cp.error.SolverError as e:
-        raise LMIInfeasible(f"the gain SDP failed ({e})") from e
+        bound = f"no certified gain with ||L||_2 <= {gain_bound:g} was found at this lambda: " if gain_bound else ""
+        raise LMIInfeasible(f"{bound}the gain SDP failed ({e})") from e
     if prob.status not in ("optimal", "optimal_inaccurate") or Lh.value is None:
         if gain_bound is not None:
             raise LMIInfeasible(f"no certified gain with ||L||_2 <= {gain_bound:g} at this "
@@ -565,7 +670,7 @@ def _dense_closed_loop(lin, eps, L, W):
     return Acl.T @ P + P @ Acl, P
 
 
-def check_extended(lin, W, L, eps, lam, margin, dense_max=800):
+def check_extended(lin, W, L, eps, lam, margin, dense_max=800, shift_rel=None):
     """Independent certificate of eq. (37): A_cl^T P + P A_cl + (lam + margin) P < 0.
 
     The sparse part -(sym(P A) + (lam + margin) P) is assembled afresh from M, K, D (without the
@@ -580,7 +685,7 @@ def check_extended(lin, W, L, eps, lam, margin, dense_max=800):
     P = lyapunov_matrix(lin, eps)
     lt = lam + margin
     A0 = -(PA + PA.T + lt * P)
-    ok, det = pd_minus_feedback(A0, PB, W, L)
+    ok, det = pd_minus_feedback(A0, PB, W, L, shift_rel=1e-9 if shift_rel is None else shift_rel)
     method = ("sparse LDL^T inertia of -(sym(P A) + (lambda+margin) P) (no pivoting, "
               "backward-error-bounded shift) + bordered/Haynsworth low-rank update for the "
               "feedback P B L W^T")

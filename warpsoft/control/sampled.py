@@ -56,10 +56,11 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from warpsoft.control.inertia import pd_minus_feedback
-from warpsoft.control.lmi import ClosedLoopCheck, ReducedTest, _pa_independent, open_loop_decay, reduced_test_phi
+from warpsoft.control.inertia import Factorization, factor_symmetric, pd_minus_feedback
+from warpsoft.control.lmi import (ClosedLoopCheck, ReducedTest, _margin, _pa_independent, open_loop_decay,
+                                  reduced_test_phi, threshold)
 from warpsoft.control.lyapunov import as_lyapunov, sampled_system
-from warpsoft.errors import LMIInfeasible
+from warpsoft.errors import LMIInfeasible, Undecided
 
 __all__ = ["SampledCondition", "sampled_condition", "sampled_open_loop_decay", "sampled_max_decay",
            "check_sampled", "dense_sampled_closed_loop", "sampled_rate", "continuous_rate"]
@@ -93,13 +94,62 @@ class SampledCondition:
     SPA: sp.csr_matrix
     N1: np.ndarray      # [0; h P B]  (4n x m)
     N2: np.ndarray      # [W; W]      (4n x r)
+    _fP: object = None  # the LDL^T of P, made once (the Schur-complement solves need P^-1)
 
     def phi(self, lam):
         return _psi0(self.P, self.SPA, self.h, math.exp(-lam * self.h))
 
+    def factor(self, lam) -> Factorization:
+        """Psi_0'(lam) factored through its Schur complement (module docstring): eliminating the
+        (1, 1) block -rho^2 P < 0 leaves (g / rho^2) P + h sym(P A) = h Phi(lambda'), the continuous
+        condition's matrix at lambda' = (e^(lambda h) - 1) / h (g = 1 - rho^2), so
+        In(Psi_0') = (0, 2n, 0) + In(h Phi(lambda')): one 2n-row LDL^T per rate instead of a 4n-row one,
+        and solves with Psi_0' from it and from P's (made once). A :class:`Factorization` of the
+        unit-diagonal scaled Psi_0' (no shift) for `reduced_test_phi`."""
+        h, P, S = self.h, self.P, self.SPA
+        rho2 = math.exp(-lam * h)
+        g = 1.0 - rho2
+        n2 = P.shape[0]
+        if self._fP is None:
+            self._fP = factor_symmetric(P)
+        fP = self._fP
+        fS = factor_symmetric((g / rho2) * P + h * S)
+        psi = self.phi(lam)
+        d = np.abs(psi.diagonal())
+        s = 1.0 / np.sqrt(np.where(d > 1e-300, d, max(float(d.max()), 1.0)))
+        sP, sS = fP.scale, fS.scale
+
+        def psi_solve(b):
+            b1, b2 = b[:n2], b[n2:]
+            c = (g / rho2)
+            x2 = _scaled_solve(fS, sS, b2 + c * b1)
+            x1 = -_scaled_solve(fP, sP, b1) / rho2 + c * x2
+            return np.concatenate([x1, x2])
+
+        def solve_hat(bh):                          # (S Psi_0' S)^-1 = S^-1 Psi_0'^-1 S^-1
+            bh = np.asarray(bh, float)
+            inv = (1.0 / s)[:, None] if bh.ndim == 2 else 1.0 / s
+            return inv * psi_solve(inv * bh)
+
+        Sd = sp.diags(s)
+        return Factorization(2 * n2, s, 0.0, fS.pos, fS.neg + n2, fS.zero, fS.err, fS.min_abs_pivot,
+                             f"Schur complement h Phi(lambda') of -rho^2 P: {fS.method}", solve_hat,
+                             fS.growth, (Sd @ psi @ Sd).tocsr())
+
     def test(self, lam, **kw) -> ReducedTest:
-        """Exact test: is there L with Psi(L) < 0 at the rate lam [1/s]?"""
-        return reduced_test_phi(self.phi(lam), self.N1, self.N2, lam=lam, **kw)
+        """Exact test: is there L with Psi(L) < 0 at the rate lam [1/s]? (Psi_0' factored through its
+        Schur complement, :meth:`factor`.)"""
+        try:
+            f = self.factor(lam)
+        except Undecided:
+            return reduced_test_phi(self.phi(lam), self.N1, self.N2, lam=lam, **kw)
+        return reduced_test_phi(None, self.N1, self.N2, lam=lam, factorization=f, **kw)
+
+
+def _scaled_solve(f, s, b):
+    """A^-1 b from the factorisation f of diag(s) A diag(s)."""
+    sc = s[:, None] if np.ndim(b) == 2 else s
+    return sc * f.solve(sc * b)
 
 
 def sampled_condition(lin, p, h, W):
@@ -116,33 +166,39 @@ def sampled_condition(lin, p, h, W):
     return SampledCondition(float(h), lyap.P(lin), lyap.sym_PA(lin), N1, N2)
 
 
-def sampled_open_loop_decay(lin, p, h, rtol=1e-6):
+def sampled_open_loop_decay(lin, p, h, rtol=1e-6, estimate=None):
     """The largest rate lambda [1/s] that L = 0 certifies for the sampled loop: ln(1 + h mu_1) / h,
-    mu_1 the continuous open-loop rate (exactly bracketed)."""
-    return sampled_rate(open_loop_decay(lin, p, rtol=rtol), h)
+    mu_1 the continuous open-loop rate (exactly bracketed; `estimate`: a rough mu_1, see
+    :func:`lmi.pencil_eigs`)."""
+    return sampled_rate(open_loop_decay(lin, p, rtol=rtol, estimate=estimate), h)
 
 
 def sampled_max_decay(lin, W, p, h, lower, estimate=None, rtol=1e-3, cond=None):
-    """The largest sampled rate any gain certifies with this member (bisection of the exact test
-    from a certified `lower`, e.g. the open loop's rate). Returns (lo, hi, history)."""
+    """The largest sampled rate any gain certifies with this member, from a certified `lower` (e.g. the
+    open loop's rate): expansion from `estimate` until a test fails, then :func:`lmi.threshold` on
+    the exact test's margin. Returns (lo, hi, history)."""
     cond = cond or sampled_condition(lin, p, h, W)
     history = []
 
     def ok(lam):
         t = cond.test(lam)
         history.append((float(lam), bool(t.feasible), t.reason))
-        return t.feasible
+        return t.feasible, _margin(t)
 
     lo = float(lower) if np.isfinite(lower) else 0.0     # an open loop certifying no rate: search from 0
     scale = max(abs(lo), 1e-9)
     hi = float(estimate) if estimate is not None and estimate > lo else lo + scale
-    while ok(hi):
-        lo, hi = hi, hi + 2.0 * (hi - lo)
-        if hi > 50.0 / h:
+    f_lo = None
+    while True:
+        passed, f = ok(hi)
+        if not passed:
+            f_hi = f
             break
-    while hi - lo > rtol * max(abs(lo), scale):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        lo, f_lo, hi = hi, f, hi + 2.0 * (hi - lo)
+        if hi > 50.0 / h:
+            f_hi = None
+            break
+    lo, hi = threshold(ok, lo, hi, rtol * max(abs(lo), scale), f_lo, f_hi)
     return lo, hi, history
 
 
@@ -153,7 +209,7 @@ def dense_sampled_closed_loop(lin, L, W, h):
     return np.linalg.solve(E.toarray(), F.toarray() + G @ L @ np.asarray(W, float).T)
 
 
-def check_sampled(lin, W, L, p, h, lam, margin, dense_max=800):
+def check_sampled(lin, W, L, p, h, lam, margin, dense_max=800, shift_rel=None):
     """Independent certificate of V(x_{k+1}) <= exp(-(lam + margin) h) V(x_k), V = x^T P x, along
     the sampled loop T x_{k+1} = (I + h B L W^T) x_k, by -Psi(L) > 0 (module docstring)."""
     lyap = as_lyapunov(p)
@@ -167,7 +223,7 @@ def check_sampled(lin, W, L, p, h, lam, margin, dense_max=800):
     n2 = P.shape[0]
     G = np.vstack([np.zeros_like(PB), h * PB])
     F = np.vstack([W, W])
-    ok, det = pd_minus_feedback(A0, G, F, L)      # -Psi(L) = -Psi_0 - sym(G L F^T)
+    ok, det = pd_minus_feedback(A0, G, F, L, shift_rel=1e-9 if shift_rel is None else shift_rel)  # -Psi(L) = -Psi_0 - sym(G L F^T)
     det.update(dt=float(h), rho2=rho2, lyapunov=lyap.as_dict())
     method = ("-Psi(L) = -[[-rho^2 P, J^T P], [P J, -P + h sym(P A)]] > 0 (it implies V(x+) <= rho^2 V(x) along "
               "the sampled loop), in the coordinates x = a + b, w = b; P A from P[:, v] M^-1 [-D, -K] + P[:, d] [I, 0]; sparse LDL^T inertia count "

@@ -251,10 +251,12 @@ class LyapunovChoice:
     evaluations: int
     seconds: float
     surrogate: dict
+    open_loop_rate: float = float("nan")     # the member's open-loop rate on the surrogate
 
     def as_dict(self):
         return dict(lyapunov=self.lyapunov.as_dict(), surrogate_rate=self.surrogate_rate, objective=self.objective,
-                    evaluations=self.evaluations, seconds=self.seconds, surrogate=self.surrogate)
+                    evaluations=self.evaluations, seconds=self.seconds, surrogate=self.surrogate,
+                    surrogate_open_loop_rate=self.open_loop_rate)
 
 
 def choose_lyapunov(lin, W=None, dt=None, family="P_c+", closed_loop=None, surrogate=None, V=None):
@@ -278,7 +280,8 @@ def choose_lyapunov(lin, W=None, dt=None, family="P_c+", closed_loop=None, surro
                             "surrogate (is the model stable, with M, K > 0 and D >= 0?)")
     info = dict(modes=int(sur.omega2.size), states=int(2 * sur.lin.n), rayleigh=list(sur.rayleigh),
                 omega2_max=float(sur.omega2_max))
-    return LyapunovChoice(lyap, float(best), objective, len(ev), time.perf_counter() - t0, info)
+    ol = float(best) if not closed_loop else surrogate_open_loop_rate(sur, lyap)
+    return LyapunovChoice(lyap, float(best), objective, len(ev), time.perf_counter() - t0, info, float(ol))
 
 
 def _search(sur, closed_loop, dt, family):
