@@ -630,7 +630,8 @@ def _largest_rate(lin, W, lyap, dt, method, rtol, estimate=None, open_loop_estim
     its record). mu1 is the open loop's certified rate; the bracket [lower, upper] of lambda* is
     exact for method "reduced" (continuous or sampled at dt), the SDP's value for "full"."""
     if dt is not None:
-        mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt, estimate=open_loop_estimate)
+        # the search's lower end: the first proved rate (the certified open loop is open_loop_certificate's)
+        mu1 = sampled.sampled_open_loop_decay(lin, lyap, dt, estimate=open_loop_estimate, refine=0.0)
         cond = sampled.sampled_condition(lin, lyap, dt, W)
         lo, hi, hist = sampled.sampled_max_decay(lin, W, lyap, dt, mu1, estimate=estimate, rtol=rtol, cond=cond)
         return mu1, lo, hi, cond, None, dict(lower=lo, upper=hi, tests=len(hist))

@@ -14,6 +14,7 @@ the algebra reads in one place; its inertia decisions are in warpsoft.control.in
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -186,25 +187,27 @@ def pencil_eigs(lin, eps, k, dense_max=400, vectors=False, estimate=None):
     return w[order], V[:, order], float(err)
 
 
-def open_loop_decay(lin, p, rtol=1e-6, estimate=None):
+def open_loop_decay(lin, p, rtol=1e-6, estimate=None, refine=1.25):
     """The largest rate lambda that L = 0 certifies with V = x^T P x (eq. 34, 37 for P_eps).
 
     mu_1 = sup{lambda : sym(P A) + lambda P < 0}, the smallest generalised eigenvalue of
     (-sym(P A), P). Estimated by :func:`pencil_eigs` (an eigenvalue of the pencil, so at or
     above mu_1) and then proved from below: -Phi(lambda) > 0 by a rigorous positive-pivot
     factorisation at lambda = mu_1 (1 - rtol), or, where the factorisation's error bound does not
-    resolve that, as close below as it does (:func:`_open_loop_bracket`). Returns the proved rate. lambda is the rate of V; the state norm decays at lambda / 2.
+    resolve that, as close below as it does (:func:`_open_loop_bracket`, refined until the proved and
+    the unproved back-offs are within the factor `refine`; refine=0: the first proved one, as the
+    designs' searches use it). Returns the proved rate. lambda is the rate of V; the state norm decays at lambda / 2.
     The energy (eq. 31, eps = 0): returns 0.0 (the d-d block of V' is identically zero).
     """
     lyap = as_lyapunov(p)
     if lyap.is_energy:
         return 0.0
     check_lyapunov(lin, lyap)
-    return _open_loop_bracket(lin, lyap, rtol, estimate=estimate)[0]
+    return _open_loop_bracket(lin, lyap, rtol, estimate=estimate, refine=refine)[0]
 
 
 def _open_loop_bracket(lin, p, rtol, mu_est=None, x_est=None, grow=4.0, max_probes=30, estimate=None,
-                       err_est=float("nan")):
+                       err_est=float("nan"), refine=0.0):
     """(lo, hi): -Phi(lo) > 0 proved (rigorous positive-definiteness test), hi = mu_est (1 + rtol) an
     upper end of mu_1 from the pencil's eigenvalue estimate (a computed eigenvalue of the pencil, so
     never below mu_1 up to its tolerance), not a proof.
@@ -217,7 +220,9 @@ def _open_loop_bracket(lin, p, rtol, mu_est=None, x_est=None, grow=4.0, max_prob
     plus the failed factorisation's error bound, and by `grow` times the last step beyond that. One to
     three factorisations instead of a bisection to rtol. The first probe already backs off by the
     error bound `err_est` of a like factorisation (the pencil's shift's) where it is known.
-    `estimate`: a rough mu_1 (the modal surrogate's) for the pencil's shift."""
+    `estimate`: a rough mu_1 (the modal surrogate's) for the pencil's shift. refine > 1: then bisect
+    the back-off (geometrically) between the last one not proved and the proved one until their ratio
+    is below `refine`: the proof's own resolution, at a few more factorisations."""
     if mu_est is None:
         w, X, err_est = pencil_eigs(lin, p, 1, vectors=True, estimate=estimate)
         mu_est, x_est = float(w[0]), X[:, 0]
@@ -233,18 +238,35 @@ def _open_loop_bracket(lin, p, rtol, mu_est=None, x_est=None, grow=4.0, max_prob
     delta, shift = rtol * scale, 1e-9
     if np.isfinite(err_est):
         # the pencil's shift was factored with the same sparsity: its error bound predicts this one's
-        shift = max(shift, 4.4 * err_est)
+        shift = max(shift, 1.5 * err_est)
         if g > 0:
             delta = max(delta, 2.0 * (shift + err_est) / g)
-    for _ in range(max_probes):
-        lo = mu_est - delta
+
+    def proved(lam):
         # rigorous: an all-positive-pivot factorisation of a nearly singular indefinite matrix is not
         # evidence by itself (its growth can hide a negative eigenvalue); the bound must be below the shift
-        ok, f = is_positive_definite(-(SPA + lo * P), rigorous=True, shift_rel=shift)
+        try:
+            return is_positive_definite(-(SPA + lam * P), rigorous=True, shift_rel=shift)
+        except Undecided:                        # the factorisation broke down: not proved
+            return False, None
+
+    failed = 0.0                                 # the largest back-off not proved
+    for _ in range(max_probes):
+        lo = mu_est - delta
+        ok, f = proved(lo)
         if ok:
+            # refine: the proof's resolution lies between the failed and the proved back-off
+            while refine > 1.0 and delta > refine * max(failed, rtol * scale):
+                mid = math.sqrt(delta * max(failed, rtol * scale))
+                if proved(mu_est - mid)[0]:
+                    delta, lo = mid, mu_est - mid
+                else:
+                    failed = mid
             return lo, hi
-        shift = max(shift, 4.4 * f.err)
-        need = 2.0 * (shift + f.err) / g if g > 0 else 0.0
+        failed = delta
+        ferr = f.err if f is not None else shift
+        shift = max(shift, 1.5 * ferr)
+        need = 2.0 * (shift + ferr) / g if g > 0 else 0.0
         delta = max(grow * delta, need) if need <= delta else need
     raise Undecided(f"the open-loop rate of {as_lyapunov(p).describe()}: no rate up to {delta:.3g} below the "
                     f"pencil's estimate {mu_est:.6g} was proved (-Phi(lambda) > 0)")
