@@ -48,7 +48,8 @@ def save_design(path, dt):
     u[0] = 0.3
     q_start = robot.equilibrium(u, guess=lin.q0.reshape(-1, 3)).positions
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, L=robust.L, Wv=robust.Wv, Wd=robust.Wd, free=lin.free_dofs, q_eq=lin.q0, q_start=q_start,
+    np.savez(path, L=robust.L, L_nominal=nominal.L, Wv=robust.Wv, Wd=robust.Wd, free=lin.free_dofs, q_eq=lin.q0,
+             q_start=q_start,
              dt=dt, rate=robust.certificate.rate, verified=robust.certificate.verified)
     print(f"saved {path}: robust certified {robust.certificate.rate:.3f} 1/s (verified {robust.certificate.verified})")
 
