@@ -187,7 +187,7 @@ def pencil_eigs(lin, eps, k, dense_max=400, vectors=False, estimate=None):
     return w[order], V[:, order], float(err)
 
 
-def open_loop_decay(lin, p, rtol=1e-6, estimate=None, refine=1.25):
+def open_loop_decay(lin, p, rtol=1e-6, estimate=None, refine=1.05):
     """The largest rate lambda that L = 0 certifies with V = x^T P x (eq. 34, 37 for P_eps).
 
     mu_1 = sup{lambda : sym(P A) + lambda P < 0}, the smallest generalised eigenvalue of

@@ -166,7 +166,7 @@ def sampled_condition(lin, p, h, W):
     return SampledCondition(float(h), lyap.P(lin), lyap.sym_PA(lin), N1, N2)
 
 
-def sampled_open_loop_decay(lin, p, h, rtol=1e-6, estimate=None, refine=1.25):
+def sampled_open_loop_decay(lin, p, h, rtol=1e-6, estimate=None, refine=1.05):
     """The largest rate lambda [1/s] that L = 0 certifies for the sampled loop: ln(1 + h mu_1) / h,
     mu_1 the continuous open-loop rate (exactly bracketed; `estimate`: a rough mu_1, see
     :func:`lmi.pencil_eigs`; `refine` as in :func:`lmi.open_loop_decay`)."""
