@@ -294,8 +294,9 @@ def open_loop_decay(lin, eps=None, *, family="P_c+", dt=None, lyapunov=None):
     warpsoft.control.lyapunov; parameters from :func:`warpsoft.control.search.choose_lyapunov`),
     decided exactly on the full model. ``eps``: the paper's P_eps (eq. 32; eps = 0 the energy,
     rate 0). ``lyapunov``: a given :class:`Lyapunov`. The rate is that of V; the state's norm decays
-    at lambda / 2. The smallest generalised eigenvalue of (-sym(P A), P) (eq. 34), bracketed by exact
-    factorisation tests (``warpsoft.control.lmi.open_loop_decay``).
+    at lambda / 2. The smallest generalised eigenvalue of (-sym(P A), P) (eq. 34), estimated by the
+    pencil's eigenvalue and proved from below by rigorous factorisation tests as close as they
+    resolve (``warpsoft.control.lmi.open_loop_decay``; on stiff models a few percent below).
     """
     if lyapunov is None:
         lyapunov = Lyapunov.paper(eps) if eps is not None else choose_lyapunov(lin, family=family,
