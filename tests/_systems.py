@@ -3,7 +3,7 @@
 - the shared reference data: `SHARED`, `TRUNK_DIR`, `require_shared`, `shared_trunk_robot`;
 - `exact`: solver options for tests that need implicit steps solved to round-off (Cholesky on the CPU);
 - small beam robots: `beam` (the preconditioner, CG and initial-guess tests' beam),
-  `batch_beam` and `batch_robots` (the batch and assembly tests' robots), `robot_and_basis`
+  `batch_beam` and `batch_robots` (the batch and assembly tests' robots), `two_cable_beam`, `robot_and_basis`
   and `collocated_damping` (the feedback tests' two-cable beam and a dissipative gain);
 - a synthetic 3-D mass-spring chain (`chain_matrices`, `make_chain`) for the linear-model and
   reduction tests (eq. 7-12);
@@ -68,12 +68,13 @@ def exact(device):
 
 
 # ----------------------------------------------------------------------------- beam robots
-def beam(young=3e5, cells=(8, 2, 2), length=0.05, poisson=0.45, rayleigh=(0.1, 0.05)):
+def beam(young=3e5, cells=(8, 2, 2), length=0.05, poisson=0.45, rayleigh=(0.1, 0.05), density=1000.0,
+         gravity=(0.0, -9.81, 0.0)):
     """The preconditioner / CG tests' cantilever beam with one pulling cable along its top
     (`rayleigh`: the damping's (mass, stiffness) coefficients)."""
     mesh = ws.mesh.beam(size=(length, 0.01, 0.01), cells=cells)
-    robot = ws.SoftRobot(mesh, ws.Material(young, poisson, 1000.0), rayleigh_mass=rayleigh[0],
-                         rayleigh_stiffness=rayleigh[1], gravity=(0.0, -9.81, 0.0))
+    robot = ws.SoftRobot(mesh, ws.Material(young, poisson, density), rayleigh_mass=rayleigh[0],
+                         rayleigh_stiffness=rayleigh[1], gravity=gravity)
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
     robot.add_cable([[-0.01, 0.008, 0.005], [0.3 * length, 0.008, 0.005], [length, 0.008, 0.005]],
                     pull_point=True, name="top")
@@ -91,11 +92,14 @@ def batch_robots():
     return [batch_beam(2e5, (8, 2, 2)), batch_beam(5e5, (8, 2, 2)), batch_beam(3e5, (6, 1, 2), length=0.04)]
 
 
-def robot_and_basis():
-    """The feedback tests' beam with two cables, its linearisation and a basis of the cables'
-    force directions."""
-    L, H = 0.05, 0.01
-    mesh = ws.mesh.beam(size=(L, H, H), cells=(8, 2, 2))
+#: the two-cable beam's length and height [m]
+TWO_CABLE_L, TWO_CABLE_H = 0.05, 0.01
+
+
+def two_cable_beam(cells=(8, 2, 2)):
+    """The feedback tests' cantilever beam with two pulling cables, "top" and "bottom" (not frozen)."""
+    L, H = TWO_CABLE_L, TWO_CABLE_H
+    mesh = ws.mesh.beam(size=(L, H, H), cells=cells)
     robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.35, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
                          gravity=(0.0, -9.81, 0.0))
     robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
@@ -103,6 +107,13 @@ def robot_and_basis():
                     pull_point=True, name="top")
     robot.add_cable([[-0.01, 0.2 * H, 0.5 * H], [0.3 * L, 0.2 * H, 0.5 * H], [L, 0.2 * H, 0.5 * H]],
                     pull_point=True, name="bottom")
+    return robot
+
+
+def robot_and_basis():
+    """The feedback tests' beam with two cables (`two_cable_beam`), its linearisation and a basis of
+    the cables' force directions."""
+    robot = two_cable_beam()
     lin = robot.linearize([0.1, 0.1])
     Wb, _ = np.linalg.qr(lin.H.toarray().T)  # a basis of the cables' force directions (n x m)
     return robot, lin, Wb

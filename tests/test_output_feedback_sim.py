@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _systems import modal_basis  # noqa: E402
+from _systems import TWO_CABLE_H, TWO_CABLE_L, modal_basis, two_cable_beam  # noqa: E402
 
 import warpsoft as ws  # noqa: E402
 from warpsoft.control.design import design_controller  # noqa: E402
@@ -26,17 +26,10 @@ STD = 2e-5      # [m]: visible against the ~1e-3 m deflections
 
 
 def sensed_beam(markers=(("tip", 1.0), ("mid", 0.5)), encoder=True, std=STD):
-    """tests/_systems.robot_and_basis's beam (two cables) with markers on its axis at the given fractions
-    of its length and an encoder on the top cable."""
-    L, H = 0.05, 0.01
-    mesh = ws.mesh.beam(size=(L, H, H), cells=(8, 2, 2))
-    robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.35, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
-                         gravity=(0.0, -9.81, 0.0))
-    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
-    robot.add_cable([[-0.01, 0.8 * H, 0.5 * H], [0.3 * L, 0.8 * H, 0.5 * H], [L, 0.8 * H, 0.5 * H]],
-                    pull_point=True, name="top")
-    robot.add_cable([[-0.01, 0.2 * H, 0.5 * H], [0.3 * L, 0.2 * H, 0.5 * H], [L, 0.2 * H, 0.5 * H]],
-                    pull_point=True, name="bottom")
+    """tests/_systems.two_cable_beam with markers on its axis at the given fractions of its length and
+    an encoder on the top cable."""
+    L, H = TWO_CABLE_L, TWO_CABLE_H
+    robot = two_cable_beam()
     for name, f in markers:
         robot.add_marker(name, [f * L, 0.5 * H, 0.5 * H], noise_std=std)
     if encoder:

@@ -5,7 +5,7 @@ shape is then the equilibrium), against the affine model the robust certificate 
 import numpy as np
 import pytest
 
-import warpsoft as ws
+import _systems
 from warpsoft.control.robust import scaled_model
 from warpsoft.errors import ModelError
 
@@ -13,11 +13,8 @@ FACTORS = dict(young=1.3, density=0.8, rayleigh_mass=0.6, rayleigh_stiffness=1.7
 
 
 def beam(young=3e5, density=1000.0, a=0.4, b=0.02, gravity=(0.0, 0.0, 0.0)):
-    mesh = ws.mesh.beam(size=(0.05, 0.01, 0.01), cells=(6, 2, 2))
-    robot = ws.SoftRobot(mesh, ws.Material(young, 0.4, density), rayleigh_mass=a, rayleigh_stiffness=b,
-                         gravity=gravity)
-    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
-    robot.add_cable([[-0.01, 0.008, 0.005], [0.03, 0.008, 0.005], [0.05, 0.008, 0.005]], pull_point=True)
+    """tests/_systems.beam (one cable) with a tip marker."""
+    robot = _systems.beam(young, cells=(6, 2, 2), poisson=0.4, rayleigh=(a, b), density=density, gravity=gravity)
     robot.add_marker("tip", [0.05, 0.005, 0.005])
     return robot
 

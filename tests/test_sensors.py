@@ -13,21 +13,9 @@ from warpsoft.linear.linear_model import LinearModel, position_output_matrix
 from warpsoft.linear.linearize import default_output_nodes
 from warpsoft.sim import sensors as S
 
-L, H = 0.05, 0.01
+from _systems import TWO_CABLE_H as H, TWO_CABLE_L as L, two_cable_beam
+
 U0 = [0.3, 0.05]  # N: unequal tensions bend the beam up and twist nothing: a deformed equilibrium
-
-
-def two_cable_beam(cells=(8, 2, 2)):
-    """The feedback tests' beam with two cables (tests/_systems.robot_and_basis), not yet frozen."""
-    mesh = ws.mesh.beam(size=(L, H, H), cells=cells)
-    robot = ws.SoftRobot(mesh, ws.Material(2e5, 0.35, 1000.0), rayleigh_mass=0.5, rayleigh_stiffness=0.01,
-                         gravity=(0.0, -9.81, 0.0))
-    robot.fix_nodes(np.flatnonzero(mesh.nodes[:, 0] < 1e-12))
-    robot.add_cable([[-0.01, 0.8 * H, 0.5 * H], [0.3 * L, 0.8 * H, 0.5 * H], [L, 0.8 * H, 0.5 * H]],
-                    pull_point=True, name="top")
-    robot.add_cable([[-0.01, 0.2 * H, 0.5 * H], [0.3 * L, 0.2 * H, 0.5 * H], [L, 0.2 * H, 0.5 * H]],
-                    pull_point=True, name="bottom")
-    return robot
 
 
 def tip_node(robot):
