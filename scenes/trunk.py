@@ -37,7 +37,7 @@ from warpsoft.io import metrics
 from warpsoft.io import plots
 from warpsoft.io import usd as wsusd
 from warpsoft.robots import read_sofa_cables
-from warpsoft.cli import check_scene_args, scene_main
+from warpsoft.cli import check_scene_args, json_default, scene_main
 from warpsoft.control.design import design_controller, lqr_gain, open_loop_certificate
 from warpsoft.control.feedback import StateFeedback
 from warpsoft.control.lyapunov import Lyapunov
@@ -225,19 +225,11 @@ def run_experiment(args, log=print):
         pod=dict(inner_product=args.pod_inner_product, captured_energy=[float(c) for c in proj.captured_energy()]),
         timings=timings,
     )
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=json_default))
     table = summary_table(results)
     log(table)
     log(f"outputs in {out}/: metrics.json, norms.png, reduced_states.png, tensions.png, captured_energy.png, *.usdc")
     return summary
-
-
-def _json_default(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return str(x)
 
 
 def summary_table(results) -> str:

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 import warpsoft as ws
-from warpsoft.cli import check_scene_args, scene_main
+from warpsoft.cli import check_scene_args, json_default, scene_main
 from warpsoft.control.design import design_controller
 from warpsoft.control.feedback import StateFeedback
 from warpsoft.control.observer import design_observer, kalman_observer
@@ -291,7 +291,7 @@ def run_experiment(args, log=print):
                               release=dict(cable=args.release_cable, tension=args.release_tension)))
     if args.bench:
         summary["per_step_cost"] = bench(robot_m, lin, ctrl, observers["output_feedback"], q_start, args, log)
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=json_default))
     log(summary_table(results))
     log(f"goals: {json.dumps(goals)}")
     return summary
@@ -362,16 +362,6 @@ def bench(robot, lin, ctrl, ofb, q_start, args, log, steps=200):
     log("per-step cost: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
                                       for k, v in out.items()))
     return out
-
-
-def _json_default(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    if isinstance(x, complex):
-        return [x.real, x.imag]
-    return str(x)
 
 
 def summary_table(results) -> str:

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 import warpsoft as ws
-from warpsoft.cli import scene_main
+from warpsoft.cli import json_default, scene_main
 from warpsoft.control import tracking as trk
 from warpsoft.errors import ModelError
 from warpsoft.io import metrics
@@ -142,14 +142,6 @@ def tip_points(robot):
     lo, hi = robot.mesh.bounds()
     L = float(hi[2] - lo[2])
     return np.array([[0.0, 0.0, hi[2]], [0.0, 0.0, hi[2] - 0.05 * L]])
-
-
-def _json_default(x):
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return str(x)
 
 
 def run_experiment(args, log=print):
@@ -343,7 +335,7 @@ def run_experiment(args, log=print):
         pod=dict(captured_energy=[float(c) for c in proj.captured_energy()], snapshots=int(snaps.num_snapshots)),
         timings=timings,
     )
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=json_default))
     log(summary_table(results))
     log(f"goals: steady-state error with feedback under E x {args.mismatch:g}: "
         f"{goals['steady_state_error_mismatch_feedback_m'] * 1e3:.3f} mm (goal < {args.goal_error * 1e3:g} mm: "

@@ -97,6 +97,19 @@ def scene_main(parser, run, argv=None):
         _fail(parser.prog, exc)
 
 
+def json_default(x):
+    """`json.dumps(..., default=json_default)` for a scene's metrics.json: numpy arrays as lists,
+    numpy scalars as Python numbers, complex numbers as [real, imag], anything else as its str."""
+    import numpy as np
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, complex):
+        return [x.real, x.imag]
+    return str(x)
+
+
 def cmd_run(args, rest):
     scene = _load_scene(args.scene)
     if "main" not in scene:
