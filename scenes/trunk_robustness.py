@@ -21,7 +21,6 @@ that band for the last 0.5 s of the run.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import shutil
 import time
@@ -63,25 +62,23 @@ def parser():
     return p
 
 
-@functools.lru_cache(maxsize=2)
 def nominal_trunk(quick):
-    """The nominal trunk of warpsoft.robots.trunk_robot (built once per process: a worker's batches scale it)."""
+    """The nominal trunk of warpsoft.robots.trunk_robot (the coarse one with `quick`)."""
     mesh = ws.mesh.trunk(resolution=QUICK_RESOLUTION) if quick else ws.mesh.trunk(preset="softrobots")
     return ws.trunk_robot(mesh)
-
-
-def build_trunk(quick, factors=None):
-    """The trunk with its material and damping scaled by `factors` (`SoftRobot.scaled`)."""
-    return nominal_trunk(quick).scaled(**(factors or {}))
 
 
 def make_runner(quick, gains, Wv, Wd, free, q_eq, q_start, dt, duration, device, hold=0.5, record_every=1):
     """The sweep's batched function: rows (factors + gain name) -> one metrics dict per row. The
     trajectory is sampled every `record_every` steps (the settling time's resolution)."""
 
+    base = {}       # the nominal trunk, built at this runner's first batch; each robot is it scaled
+
     def run_batch(rows):
-        robots = [build_trunk(quick, {k: row[k] for k in ("young", "density", "rayleigh_mass",
-                                                          "rayleigh_stiffness")}) for row in rows]
+        if "robot" not in base:
+            base["robot"] = nominal_trunk(quick)
+        robots = [base["robot"].scaled(**{k: row[k] for k in ("young", "density", "rayleigh_mass",
+                                                              "rayleigh_stiffness")}) for row in rows]
         joined, layout = ws.batch(robots)
         B = len(rows)
         sim = ws.Simulator(joined, dt=dt, device=device, initial_positions=layout.join([q_start] * B),
@@ -119,7 +116,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
     t0 = time.perf_counter()
-    robot = build_trunk(args.quick)
+    robot = nominal_trunk(args.quick)
     lin = robot.linearize(np.zeros(robot.num_cables))
     snaps = ws.collect_snapshots(robot, lin, amplitude=0.2, dt=args.dt, device=args.device, progress=False)
     proj = ws.pod(snaps, r_v=3, r_d=3, inner_product="mass", M=lin.M)
