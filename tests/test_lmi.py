@@ -197,11 +197,13 @@ def test_threshold_brackets_a_known_threshold_in_fewer_probes_than_bisection(t, 
         return ok, f
 
     tol = 1e-4
-    lo, hi = lmi.threshold(test, 0.0, 1.0, tol, f_lo=test(0.0)[1], f_hi=test(1.0)[1])
-    assert lo < t <= hi and hi - lo <= tol
-    assert lo in probes and hi in probes
     bisection = int(np.ceil(np.log2(1.0 / tol)))        # 14 probes
-    assert len(probes) - 2 < bisection
+    for est in (None, 0.5 * (t + 1.0)):                 # without and with a first guess (above t)
+        probes.clear()
+        lo, hi = lmi.threshold(test, 0.0, 1.0, tol, f_lo=test(0.0)[1], f_hi=test(1.0)[1], est=est)
+        assert lo < t <= hi and hi - lo <= tol
+        assert lo in probes and hi in probes
+        assert len(probes) - 2 < bisection
 
 
 @pytest.mark.parametrize("idx", FULL_CASES)

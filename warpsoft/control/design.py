@@ -318,8 +318,8 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
     energy: K > 0, L_d = 0 and 2(1 - margin) D - sym(H^T L_v Wv^T) > 0 (``lmi.check_energy``);
     decay must be 0. ``dense=True``: also the dense cross-check at any size (2n x 2n in memory).
     shift_rel: the first shift of the rigorous definiteness test (unit-diagonal units; default 1e-9),
-    e.g. 4x the backward-error bound of an earlier factorisation of a like matrix: the test must
-    shift by more than its bound and refactors once where the first shift is too small.
+    e.g. 1.5x the backward-error bound of an earlier check of a like matrix: the test must shift by
+    more than its bound and refactors once (at twice the bound) where the first shift is too small.
     """
     Wv = np.asarray(proj.Wv, float)
     L = np.atleast_2d(np.asarray(L, float))
@@ -586,7 +586,9 @@ def design_controller(lin, proj, lyapunov="extended", eps=None, decay="max",
         info["time_design_s"] = time.perf_counter() - t2
         t3 = time.perf_counter()
         if shift is None and test is not None and np.isfinite(test.details.get("err", np.nan)):
-            shift = max(1e-9, 4.4 * test.details["err"])    # the check's matrix is like the test's Phi
+            # the check's matrix is like the test's Phi (continuous); the sampled test's 2n Schur factor
+            # has a smaller bound than the 4n check's, which then refactors once
+            shift = max(1e-9, 4.4 * test.details["err"])
         cert = certify(lin, proj, L, lyap, decay=lam_c, margin=delta / 2, dt=dt, dense=dense, shift_rel=shift)
         shift = _next_shift(cert, shift)
         if not cert.verified and method == "reduced" and objective != "deepest":

@@ -46,6 +46,12 @@ class Factorization:
     def solve(self, b):
         return self._solve(b)
 
+    def solve_original(self, b):
+        """(A - shift diag(scale)^-2)^-1 b in A's own coordinates (A^-1 b for shift 0):
+        diag(scale) solve(diag(scale) b), b a vector or a matrix of columns."""
+        sc = self.scale[:, None] if np.ndim(b) == 2 else self.scale
+        return sc * self._solve(sc * b)
+
     def refined_solve(self, b, steps=2):
         """(A_hat - shift I)^-1 b with `steps` of iterative refinement on the factored matrix
         (residual b - A x, correction from the factors). Returns (x, relative correction of the

@@ -139,8 +139,7 @@ def _block_pd_solver(lin, p):
 
     def solve(b):
         b = np.asarray(b).ravel()
-        return np.concatenate([f1.scale * f1.solve(f1.scale * b[:n]),
-                               f2.scale * f2.solve(f2.scale * b[n:])])
+        return np.concatenate([f1.solve_original(b[:n]), f2.solve_original(b[n:])])
     return solve
 
 
@@ -175,8 +174,8 @@ def pencil_eigs(lin, eps, k, dense_max=400, vectors=False, estimate=None):
             if pd:
                 break
             sigma = 4.0 * sigma if sigma < -0.5 else -1.0
-        sc, err = f.scale, f.err
-        solve = lambda b: sc * f.solve(sc * b)     # (A - sigma P)^-1 from the same LDL^T
+        err = f.err
+        solve = f.solve_original                   # (A - sigma P)^-1 from the same LDL^T
     op = spla.LinearOperator((n2, n2), matvec=solve, dtype=float)
     v0 = np.random.default_rng(0).standard_normal(n2)   # deterministic start vector
     if not vectors:
@@ -287,15 +286,15 @@ def threshold(test, lo, hi, tol, f_lo=None, f_hi=None, est=None):
 
     # margins are compressed by asinh(f / s), s the first one's size: a margin blows up towards a pencil
     # eigenvalue (the reduction's S = R^-1), which would stall the interpolation on the other side
+    big = 40.0                             # the squashed value of a missing or disagreeing margin
     sc = [abs(f_lo) if f_lo is not None and f_lo < 0 else None]
-    big = [40.0]
     ends = {"lo": lo, "hi": hi}
 
     def squash(f):
         if sc[0] is None and f < 0:
             sc[0] = -f
         if sc[0] is None:                  # no passing margin yet to scale by: a failing one counts as large
-            return big[0]
+            return big
         return float(np.arcsinh(f / sc[0]))
 
     def probe(x):
@@ -305,19 +304,19 @@ def threshold(test, lo, hi, tol, f_lo=None, f_hi=None, est=None):
         else:
             ends["hi"] = min(ends["hi"], x)
         if f is None or (f < 0) != ok:
-            return -big[0] if ok else big[0]
+            return -big if ok else big
         return squash(f)
 
+    a = squash(f_lo) if f_lo is not None and f_lo < 0 else -big       # the ends' squashed margins
+    b = squash(f_hi) if f_hi is not None and f_hi > 0 else big
     if est is not None and lo < est < hi and hi - lo > tol:
         g = probe(est)
         if g < 0:
-            lo, f_lo = est, g
+            lo, a = est, g
         else:
-            hi, f_hi = est, g
+            hi, b = est, g
     if hi - lo <= tol:
         return ends["lo"], ends["hi"]
-    a = squash(f_lo) if f_lo is not None and f_lo < 0 else -big[0]
-    b = squash(f_hi) if f_hi is not None and f_hi > 0 else big[0]
     vals = {lo: a, hi: b}
     try:
         brentq(lambda x: vals[x] if x in vals else probe(x), lo, hi, xtol=tol / 2, rtol=4 * np.finfo(float).eps,

@@ -113,17 +113,16 @@ class SampledCondition:
         if self._fP is None:
             self._fP = factor_symmetric(P)
         fP = self._fP
-        fS = factor_symmetric((g / rho2) * P + h * S)
+        c = g / rho2
+        fS = factor_symmetric(c * P + h * S)
         psi = self.phi(lam)
         d = np.abs(psi.diagonal())
         s = 1.0 / np.sqrt(np.where(d > 1e-300, d, max(float(d.max()), 1.0)))
-        sP, sS = fP.scale, fS.scale
 
         def psi_solve(b):
             b1, b2 = b[:n2], b[n2:]
-            c = (g / rho2)
-            x2 = _scaled_solve(fS, sS, b2 + c * b1)
-            x1 = -_scaled_solve(fP, sP, b1) / rho2 + c * x2
+            x2 = fS.solve_original(b2 + c * b1)
+            x1 = -fP.solve_original(b1) / rho2 + c * x2
             return np.concatenate([x1, x2])
 
         def solve_hat(bh):                          # (S Psi_0' S)^-1 = S^-1 Psi_0'^-1 S^-1
@@ -144,12 +143,6 @@ class SampledCondition:
         except Undecided:
             return reduced_test_phi(self.phi(lam), self.N1, self.N2, lam=lam, **kw)
         return reduced_test_phi(None, self.N1, self.N2, lam=lam, factorization=f, **kw)
-
-
-def _scaled_solve(f, s, b):
-    """A^-1 b from the factorisation f of diag(s) A diag(s)."""
-    sc = s[:, None] if np.ndim(b) == 2 else s
-    return sc * f.solve(sc * b)
 
 
 def sampled_condition(lin, p, h, W):
