@@ -40,10 +40,11 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from warpsoft.control import lmi, sampled
+from warpsoft.control import deflation, lmi, sampled
+from warpsoft.control.deflation import DeflatedLyapunov
 from warpsoft.control.lyapunov import Lyapunov, as_lyapunov
 from warpsoft.control.search import choose_eps, choose_lyapunov
-from warpsoft.errors import InvalidEps, LMIInfeasible, ModelError
+from warpsoft.errors import InvalidEps, LMIInfeasible, ModelError, Undecided
 
 log = logging.getLogger("warpsoft")
 
@@ -244,7 +245,7 @@ class Controller:
             cert.verified = False
             cert.details["unchecked"] = "loaded from a file: pass Controller.load(path, lin) to re-check it on a model"
             return ctrl
-        ly = Lyapunov(**cert.lyapunov) if cert.lyapunov else ("energy" if cert.kind.startswith("energy") else None)
+        ly = Lyapunov(**cert.lyapunov) if cert.lyapunov and "base" not in cert.lyapunov else ("energy" if cert.kind.startswith("energy") else None)
         if ly is None:
             raise FileFormatError(f"{path}: the certificate does not name its Lyapunov function; it cannot be re-checked")
         ctrl.certificate = certify(lin, ctrl, ctrl.L, ly, decay=cert.lam, margin=cert.margin, dt=cert.dt)
@@ -286,24 +287,48 @@ def _attach(ctrl, lin):
 
 
 # ----------------------------------------------------------------------------------------------
-def open_loop_decay(lin, eps=None, *, family="P_c+", dt=None, lyapunov=None):
+def open_loop_decay(lin, eps=None, *, family="deflated", dt=None, lyapunov=None):
     """The largest rate lambda [1/s] that L = 0 certifies: V' <= -lambda V (or, with dt, the
     sampled V(x_{k+1}) <= e^{-lambda dt} V(x_k)).
 
-    With no argument: the best certified rate of the default Lyapunov family ("P_c+",
-    warpsoft.control.lyapunov; parameters from :func:`warpsoft.control.search.choose_lyapunov`),
-    decided exactly on the full model. ``eps``: the paper's P_eps (eq. 32; eps = 0 the energy,
-    rate 0). ``lyapunov``: a given :class:`Lyapunov`. The rate is that of V; the state's norm decays
-    at lambda / 2. The smallest generalised eigenvalue of (-sym(P A), P) (eq. 34), estimated by the
-    pencil's eigenvalue and proved from below by rigorous factorisation tests as close as they
-    resolve (``warpsoft.control.lmi.open_loop_decay``; on stiff models a few percent below).
+    With no argument: the best certified rate of the default family, "deflated"
+    (warpsoft.control.deflation: the slowest eigen-directions of A deflated, a member of "P_c+" for
+    the rest), proved on the full model by :func:`warpsoft.control.deflation.deflated_open_loop_decay`;
+    where that proves nothing (or M, K, D are not symmetric) the "P_c+" family's member
+    (warpsoft.control.lyapunov; parameters from :func:`warpsoft.control.search.choose_lyapunov`).
+    ``family="P_c+"`` or ``"P_c"``: that family alone. ``eps``: the paper's P_eps (eq. 32; eps = 0 the
+    energy, rate 0). ``lyapunov``: a given :class:`Lyapunov` or
+    :class:`~warpsoft.control.deflation.DeflatedLyapunov`. The rate is that of V; the state's norm
+    decays at lambda / 2. For a member of the family: the smallest generalised eigenvalue of
+    (-sym(P A), P) (eq. 34), estimated by the pencil's eigenvalue and proved from below by rigorous
+    factorisation tests as close as they resolve (``warpsoft.control.lmi.open_loop_decay``). With dt,
+    ln(1 + dt lambda_c) / dt of the continuous rate lambda_c: for L = 0 the sampled condition is the
+    continuous one at (e^(lambda dt) - 1) / dt, for any P.
     """
+    if lyapunov is None and eps is None and family == "deflated":
+        lyapunov, rate = default_open_loop(lin)
+        if rate is not None:
+            return rate if dt is None else sampled.sampled_rate(rate, float(dt))
+    if isinstance(lyapunov, DeflatedLyapunov):
+        rate = deflation.deflated_open_loop_decay(lin, lyapunov)[0]
+        return rate if dt is None else sampled.sampled_rate(rate, float(dt))
     if lyapunov is None:
         lyapunov = Lyapunov.paper(eps) if eps is not None else choose_lyapunov(lin, family=family,
                                                                                 closed_loop=False).lyapunov
     if dt is not None:
         return sampled.sampled_open_loop_decay(lin, lyapunov, float(dt))
     return lmi.open_loop_decay(lin, lyapunov)
+
+
+def default_open_loop(lin):
+    """The default family's member for L = 0 and its proved continuous rate: (the deflated V, rate)
+    where its proof passes, else (the "P_c+" member best for the open loop, None: not yet proved)."""
+    try:
+        ly = deflation.deflated_lyapunov(lin)
+        return ly, deflation.deflated_open_loop_decay(lin, ly)[0]
+    except (Undecided, LMIInfeasible, InvalidEps, ValueError) as e:
+        log.info("deflated V not used for the open loop (%s); the P_c+ member instead", e)
+        return choose_lyapunov(lin, family="P_c+", closed_loop=False).lyapunov, None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -338,10 +363,13 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
         if eps is None:
             raise ValueError("certify(lyapunov='extended') needs eps= (the paper's P_eps) or pass a Lyapunov member")
         lyap = Lyapunov.paper(eps)
+    elif isinstance(lyapunov, DeflatedLyapunov):
+        return _certify_deflated(lin, proj, L, lyapunov, float(decay), float(margin), dt, dense_max, shift_rel)
     elif isinstance(lyapunov, Lyapunov):
         lyap = lyapunov
     else:
-        raise ValueError(f"lyapunov must be a Lyapunov member, 'extended' or 'energy', got {lyapunov!r}")
+        raise ValueError(f"lyapunov must be a Lyapunov member, a DeflatedLyapunov, 'extended' or 'energy', "
+                         f"got {lyapunov!r}")
     try:
         pcheck = lmi.check_lyapunov(lin, lyap)
     except InvalidEps as e:
@@ -387,13 +415,41 @@ def certify(lin, proj, L, lyapunov="extended", eps=None, decay=0.0, margin=0.0, 
                        None if dt is None else float(dt), lyap.as_dict())
 
 
-def open_loop_certificate(lin, proj, lyapunov=None, dt=None, family="P_c+"):
+def _certify_deflated(lin, proj, L, lyap, decay, margin, dt, dense_max, shift_rel):
+    """certify() for the deflated V (warpsoft.control.deflation.check_deflated): the continuous loop
+    with any L, the sampled loop with L = 0 (the continuous condition at (e^(lambda dt) - 1) / dt)."""
+    rate = decay + margin
+    if dt is not None and np.any(L):
+        return Certificate("none", decay, margin, False, "not checked",
+                           dict(reason="the deflated V is certified for the continuous loop (any L) and for the "
+                                       "sampled open loop (L = 0) only"), float(dt), lyap.as_dict())
+    lam = rate if dt is None else sampled.continuous_rate(rate, float(dt))
+    chk = deflation.check_deflated(lin, lmi._W_of(proj), L, lyap, lam, 0.0, dense_max=dense_max, shift_rel=shift_rel)
+    if dt is None:
+        statement = (f"{lyap.describe()}: V' <= -{rate:.6g} V along the full-order linear closed loop; the state "
+                     f"norm decays at {rate / 2:.6g} 1/s")
+        kind = "extended (37)"
+    else:
+        statement = (f"{lyap.describe()}: V(x_(k+1)) <= exp(-{rate:.6g} * {float(dt):g}) V(x_k) along the full-order "
+                     "linearised implicit-Euler open loop (the continuous condition at "
+                     f"(e^(lambda dt) - 1)/dt = {lam:.6g})")
+        kind = "sampled"
+    return Certificate(kind, decay, margin, chk.ok, chk.method, dict(chk.details, statement=statement),
+                       None if dt is None else float(dt), lyap.as_dict())
+
+
+def open_loop_certificate(lin, proj, lyapunov=None, dt=None, family="deflated"):
     """The certificate of L = 0: the open loop's rate with this member (default: the member of
-    `family` with the best open-loop rate), checked like a gain's (sampled at dt if given)."""
-    if lyapunov is None:
+    `family` best for the open loop, :func:`open_loop_decay`), checked like a gain's (sampled at dt
+    if given) at 0.95 of the proved rate."""
+    rate = None
+    if lyapunov is None and family == "deflated":
+        lyapunov, rate = default_open_loop(lin)
+    elif lyapunov is None:
         lyapunov = choose_lyapunov(lin, family=family, closed_loop=False).lyapunov
-    lyap = as_lyapunov(lyapunov)
-    rate = open_loop_decay(lin, lyapunov=lyap, dt=dt)
+    lyap = lyapunov if isinstance(lyapunov, DeflatedLyapunov) else as_lyapunov(lyapunov)
+    if rate is None or dt is not None:
+        rate = open_loop_decay(lin, lyapunov=lyap, dt=dt) if rate is None else sampled.sampled_rate(rate, float(dt))
     m = lmi.system_matrices(lin)[3].shape[0]
     r = proj.Wv.shape[1] + proj.Wd.shape[1]
     # 5% below the bracketed rate: at the rate itself the matrix is singular and no check decides, and

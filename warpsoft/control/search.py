@@ -31,7 +31,7 @@ from warpsoft.control.lyapunov import Lyapunov, system_matrices
 from warpsoft.errors import InvalidEps, LMIInfeasible, Undecided
 
 __all__ = ["ModalSurrogate", "modal_surrogate", "rayleigh_fit", "choose", "choose_lyapunov", "LyapunovChoice",
-           "choose_eps", "EpsChoice"]
+           "choose_eps", "EpsChoice", "choose_fast_base", "surrogate_fast_basis"]
 
 # surrogate size: computed modes and synthetic stiff modes
 SURROGATE_MODES = 16
@@ -293,6 +293,43 @@ def _search(sur, closed_loop, dt, family):
         lyap, best, ev = choose(lambda ly: surrogate_open_loop_rate(sur, ly), family, maxiter=200, restarts=1)
         objective = "open-loop rate"
     return lyap, best, ev, objective
+
+
+def surrogate_fast_basis(sur, q):
+    """An orthonormal real basis of the surrogate's fast invariant subspace: the span of every
+    eigen-direction of its A but the q slowest (warpsoft.control.deflation deflates those)."""
+    K, D = sur.lin.K.toarray(), sur.lin.D.toarray()          # M = I: modal coordinates
+    ns = K.shape[0]
+    A = np.block([[-D, -K], [np.eye(ns), np.zeros((ns, ns))]])
+    lam, X = np.linalg.eig(A)
+    order = np.argsort(-lam.real, kind="stable")
+    X = X[:, order[q:]]
+    U, s, _ = np.linalg.svd(np.hstack([X.real, X.imag]), full_matrices=False)
+    return U[:, s > 1e-10 * s[0]]
+
+
+def choose_fast_base(lin, q, surrogate=None, cap=1.25):
+    """The base member of a deflated V (warpsoft.control.deflation): the P(c, z_m, z_k) with the best
+    rate on the surrogate's fast invariant subspace (all but its q slowest eigen-directions), capped
+    at `cap` times the surrogate's own 2 alpha (more buys no rate, and the cap keeps c moderate)."""
+    sur = surrogate or modal_surrogate(lin)
+    Vf = surrogate_fast_basis(sur, q)
+    K, D = sur.lin.K.toarray(), sur.lin.D.toarray()
+    ns = K.shape[0]
+    two_alpha = -2.0 * np.linalg.eigvals(np.block([[-D, -K], [np.eye(ns), np.zeros((ns, ns))]])).real.max()
+
+    def rate(ly):
+        P, SPA = ly.P(sur.lin).toarray(), ly.sym_PA(sur.lin).toarray()
+        if np.linalg.eigvalsh(P).min() <= 0:
+            return -np.inf
+        mu = sla.eigh(-(Vf.T @ SPA @ Vf), Vf.T @ P @ Vf, eigvals_only=True, subset_by_index=[0, 0])[0]
+        return float(min(mu, cap * two_alpha))
+
+    with threadpool_limits(limits=1):
+        lyap, best, _ = choose(rate, "P_c+", maxiter=200, restarts=1)
+    if not np.isfinite(best):
+        raise LMIInfeasible("no base member serves the fast modes on the modal surrogate")
+    return lyap
 
 
 # ----------------------------------------------------------------------------------------------
