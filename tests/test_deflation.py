@@ -18,7 +18,6 @@ from _systems import dense_A_B, pod_like_basis, shared_trunk_robot, tet_beam  # 
 
 from warpsoft.control import deflation  # noqa: E402
 from warpsoft.control.design import certify, open_loop_certificate, open_loop_decay  # noqa: E402
-from warpsoft.control.lyapunov import Lyapunov  # noqa: E402
 
 H_STEP = 0.01
 
