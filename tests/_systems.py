@@ -348,6 +348,13 @@ def random_basis(n, r_v, r_d, seed=0):
     return make_proj(Vv, Vd)
 
 
+def certified_test_beam():
+    """The certificates' 162-DOF test beam (E 200 kPa, Rayleigh 0.2 / 0.02, two cables near the tip)
+    and a POD-like basis (3 + 3) on it: (lin, proj)."""
+    lin = tet_beam(3, 3, 7, E=200e3, alpha=0.2, beta=0.02, m=2)
+    return lin, pod_like_basis(lin, 3, 3)
+
+
 def pod_like_basis(lin, r_v, r_d, seed=0):
     """Euclidean-orthonormal bases (W = V) of slightly perturbed lowest modes (a POD stand-in)."""
     rng = np.random.default_rng(seed)

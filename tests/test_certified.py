@@ -10,7 +10,7 @@ import pytest
 import scipy.linalg as sla
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _systems import dense_A_B, make_proj, pod_like_basis, robot_and_basis, tet_beam  # noqa: E402
+from _systems import certified_test_beam, dense_A_B, make_proj, robot_and_basis, tet_beam  # noqa: E402
 
 import warpsoft as ws  # noqa: E402
 from warpsoft.control import lmi, sampled  # noqa: E402
@@ -23,9 +23,7 @@ H_STEP = 0.01
 
 @pytest.fixture(scope="module")
 def beam():
-    """The 162-DOF test beam: E 200 kPa, Rayleigh 0.2 / 0.02, two cables near the tip."""
-    lin = tet_beam(3, 3, 7, E=200e3, alpha=0.2, beta=0.02, m=2)
-    return lin, pod_like_basis(lin, 3, 3)
+    return certified_test_beam()
 
 
 def true_rate(A):

@@ -14,7 +14,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _systems import dense_A_B, pod_like_basis, shared_trunk_robot, tet_beam  # noqa: E402
+from _systems import certified_test_beam, dense_A_B, shared_trunk_robot  # noqa: E402
 
 from warpsoft.control import deflation  # noqa: E402
 from warpsoft.control.design import certify, open_loop_certificate, open_loop_decay  # noqa: E402
@@ -24,9 +24,7 @@ H_STEP = 0.01
 
 @pytest.fixture(scope="module")
 def beam():
-    """The 162-DOF test beam of test_certified.py (E 200 kPa, Rayleigh 0.2 / 0.02, two cables)."""
-    lin = tet_beam(3, 3, 7, E=200e3, alpha=0.2, beta=0.02, m=2)
-    return lin, pod_like_basis(lin, 3, 3)
+    return certified_test_beam()
 
 
 @pytest.fixture(scope="module")

@@ -304,7 +304,7 @@ def check_deflated(lin, W, L, lyap, lam, margin=0.0, dense_max=800, shift_rel=No
     part -Phi_b from M, K, D, the deflation and the feedback as one low-rank term, definiteness by
     :func:`warpsoft.control.inertia.pd_plus_lowrank`; dense cross-check for 2n <= dense_max.
     Returns a warpsoft.control.lmi.ClosedLoopCheck."""
-    from warpsoft.control.lmi import ClosedLoopCheck
+    from warpsoft.control.lmi import ClosedLoopCheck, dense_closed_loop_matrix
 
     W = np.asarray(W, float)
     L = np.atleast_2d(np.asarray(L, float))
@@ -341,12 +341,7 @@ def check_deflated(lin, W, L, lyap, lam, margin=0.0, dense_max=800, shift_rel=No
     ok = bool(ok and okP)
     n2 = N.shape[0]
     if n2 <= dense_max:
-        M, K, D, H = (x.toarray() for x in system_matrices(lin))
-        n = M.shape[0]
-        Mi = np.linalg.inv(M)
-        A = np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]])
-        B = np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))])
-        Acl = A + B @ L @ W.T
+        Acl = dense_closed_loop_matrix(lin, L, W)
         Pd = lyap.P_dense(lin)
         X = Acl.T @ Pd + Pd @ Acl
         rate = float(sla.eigh(-0.5 * (X + X.T), 0.5 * (Pd + Pd.T), eigvals_only=True, subset_by_index=[0, 0])[0])

@@ -679,14 +679,19 @@ def _pa_independent(lin, p):
     return sp.csr_matrix(PA), sp.csc_matrix(PB)
 
 
-def _dense_closed_loop(lin, eps, L, W):
-    """Dense A_cl^T P + P A_cl and P, with A built from M^-1 explicitly (small n only)."""
+def dense_closed_loop_matrix(lin, L, W):
+    """Dense A_cl = A + B L W^T with A and B built from M^-1 explicitly (small n only: cross-checks)."""
     M, K, D, H = (a.toarray() for a in system_matrices(lin))
     n = M.shape[0]
     Mi = np.linalg.inv(M)
     A = np.block([[-Mi @ D, -Mi @ K], [np.eye(n), np.zeros((n, n))]])
     B = np.vstack([Mi @ H.T, np.zeros((n, H.shape[0]))])
-    Acl = A + B @ L @ W.T
+    return A + B @ np.atleast_2d(L) @ np.asarray(W, float).T
+
+
+def _dense_closed_loop(lin, eps, L, W):
+    """Dense A_cl^T P + P A_cl and P, with A built from M^-1 explicitly (small n only)."""
+    Acl = dense_closed_loop_matrix(lin, L, W)
     P = lyapunov_matrix(lin, eps).toarray()
     return Acl.T @ P + P @ Acl, P
 
