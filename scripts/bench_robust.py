@@ -35,17 +35,18 @@ def main(argv=None):
     ap.add_argument("--young", type=float, default=0.2)
     ap.add_argument("--density", type=float, default=0.1)
     ap.add_argument("--damping", type=float, default=0.5, help="relative uncertainty of Rayleigh a and b")
+    ap.add_argument("--modes", type=int, default=3, help="modal basis size per block (r = 2 x modes)")
     ap.add_argument("--backoff", type=float, default=None, help="the robust design's backoff (default its own)")
     args = ap.parse_args(argv)
     quiet_warp()
     robot = shared_trunk() if args.sofa else generated_trunk()
     lin = robot.linearize(np.zeros(robot.num_cables))
-    proj = modal_projection(lin)
+    proj = modal_projection(lin, args.modes, args.modes)
     box = ParameterBox.relative(young=args.young, density=args.density, rayleigh_mass=args.damping,
                                 rayleigh_stiffness=args.damping)
     n2 = 2 * lin.n
     name = "SOFA trunk mesh" if args.sofa else "generated trunk"
-    print(f"# {name}: {robot.num_nodes} nodes, 2n = {n2}, m = {robot.num_cables}, r = 6, dt = {args.dt:g} s; box "
+    print(f"# {name}: {robot.num_nodes} nodes, 2n = {n2}, m = {robot.num_cables}, r = {2 * args.modes}, dt = {args.dt:g} s; box "
           f"{box.as_dict()} ({len(box.vertices())} vertices); {platform.machine()} {platform.processor() or ''}, "
           f"{time.strftime('%Y-%m-%d')}")
     nominal, t_nom, f_nom = timed(lambda: design_controller(lin, proj, dt=args.dt), n2)
