@@ -40,7 +40,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from warpsoft.control.inertia import pd_plus_lowrank
+from warpsoft.control.lmi import ClosedLoopCheck, check_lyapunov, dense_closed_loop_matrix
 from warpsoft.control.lyapunov import Lyapunov, system_matrices
+from warpsoft.control.search import choose_fast_base, modal_surrogate, surrogate_state_matrix
 from warpsoft.errors import LMIInfeasible, Undecided
 
 __all__ = ["SlowModes", "slow_modes", "DeflatedLyapunov", "deflated_lyapunov", "deflated_open_loop_decay",
@@ -95,26 +97,22 @@ def _shift_invert(M, K, D, sigma):
     return spla.LinearOperator((2 * n, 2 * n), matvec=mv, dtype=complex)
 
 
-def _candidates(lin, count):
+def _candidates(sur, count):
     """Estimates of the slowest eigenvalues of A (Im >= 0, slowest first) from the modal surrogate
-    (warpsoft.control.search): its A is the Galerkin model on the lowest modes of (K, M) and the
+    `sur` (warpsoft.control.search): its A is the Galerkin model on the lowest modes of (K, M) and the
     actuation directions, where the slow modes of a soft robot live."""
-    from warpsoft.control.search import modal_surrogate
-
-    sur = modal_surrogate(lin)
-    Ks, Ds = sur.lin.K.toarray(), sur.lin.D.toarray()
-    ns = Ks.shape[0]
-    lam = np.linalg.eigvals(np.block([[-Ds, -Ks], [np.eye(ns), np.zeros((ns, ns))]]))
+    lam = np.linalg.eigvals(surrogate_state_matrix(sur))
     lam = lam[lam.imag >= 0]
     return lam[np.argsort(-lam.real)][:count]
 
 
-def slow_modes(lin, ratio=DEFLATE_RATIO, max_dims=DEFLATE_MAX_DIMS, dense_max=400, candidates=8):
+def slow_modes(lin, ratio=DEFLATE_RATIO, max_dims=DEFLATE_MAX_DIMS, dense_max=400, candidates=8, surrogate=None):
     """The slowest eigen-directions of the open loop A (:class:`SlowModes`): those whose decay
     -Re(lambda) is at most `ratio` times the slowest one's, at most `max_dims` real directions,
     complex pairs kept whole. Dense for 2n <= dense_max; else each of the modal surrogate's
     `candidates` slowest eigenvalues is refined on the full model by shift-invert Arnoldi at it
-    (one sparse LU of sigma^2 M + sigma D + K each; the eigenvalue nearest the estimate)."""
+    (one sparse LU of sigma^2 M + sigma D + K each; the eigenvalue nearest the estimate). `surrogate`:
+    the model's :class:`~warpsoft.control.search.ModalSurrogate` where one is at hand."""
     M, K, D, _ = system_matrices(lin)
     n = M.shape[0]
     for name, X in (("M", M), ("K", K), ("D", D)):
@@ -128,7 +126,7 @@ def slow_modes(lin, ratio=DEFLATE_RATIO, max_dims=DEFLATE_MAX_DIMS, dense_max=40
     else:
         lam, X = [], []
         v0 = np.random.default_rng(0).standard_normal(2 * n).astype(complex)
-        for est in _candidates(lin, candidates):
+        for est in _candidates(surrogate or modal_surrogate(lin), candidates):
             sigma = complex(est) if abs(est.imag) > 1e-9 * abs(est) else complex(est.real)
             nu, x = spla.eigs(_shift_invert(M, K, D, sigma), k=1, which="LM", tol=1e-13, v0=v0)
             li = sigma + 1.0 / nu[0]
@@ -184,14 +182,6 @@ class DeflatedLyapunov:
     family: str = "deflated"
     _cache: dict = field(default_factory=dict, repr=False)
 
-    @property
-    def is_energy(self):
-        return False
-
-    @property
-    def eps(self):
-        return None
-
     def describe(self):
         ev = ", ".join(f"{e.real:.4g}{e.imag:+.4g}j" for e in self.modes.eigenvalues)
         return (f"V = V_b((I - Pi) x) + beta |Vl^T x|^2: the {self.modes.dims} slowest eigen-directions of A "
@@ -206,9 +196,8 @@ class DeflatedLyapunov:
     # ------------------------------------------------------------------ the low-rank parts
     def lowrank(self, lin):
         """(N, C, A^T N, N^T B): P = P_b + N C N^T (module docstring); N is 2n x 2q."""
-        key = id(lin)
-        if key in self._cache:
-            return self._cache[key]
+        if self._cache.get("lin") is lin:       # the model itself is kept: its id cannot be reused
+            return self._cache["parts"]
         M, K, D, H = system_matrices(lin)
         n = M.shape[0]
         Vr, Vl = self.modes.Vr, self.modes.Vl
@@ -228,8 +217,7 @@ class DeflatedLyapunov:
         I = np.eye(q)
         C = np.block([[0.5 * (G + G.T) + self.beta * I, -I], [-I, np.zeros((q, q))]])
         out = (N, C, AtN, NB)
-        self._cache.clear()
-        self._cache[key] = out
+        self._cache.update(lin=lin, parts=out)
         return out
 
     def PB(self, lin):
@@ -276,12 +264,10 @@ def deflated_lyapunov(lin, base=None, ratio=DEFLATE_RATIO, max_dims=DEFLATE_MAX_
     maximise the rate of P_b on the fast invariant subspace of the modal surrogate
     (warpsoft.control.search), unless `base` is given; the slow part's weight beta is `weight`
     times the balanced size of its columns (:func:`_balanced`)."""
-    from warpsoft.control import search
-    from warpsoft.control.lmi import check_lyapunov
-
-    modes = modes or slow_modes(lin, ratio=ratio, max_dims=max_dims)
+    sur = surrogate if surrogate is not None or (modes is not None and base is not None) else modal_surrogate(lin)
+    modes = modes or slow_modes(lin, ratio=ratio, max_dims=max_dims, surrogate=sur)
     if base is None:
-        base = search.choose_fast_base(lin, modes.dims, surrogate=surrogate)
+        base = choose_fast_base(lin, modes.dims, surrogate=sur)
     check_lyapunov(lin, base)                   # P_b > 0: the deflated P is then > 0 too
     modes, beta = _balanced(modes, base, lin, weight)
     return DeflatedLyapunov(base, modes, beta)
@@ -304,8 +290,6 @@ def check_deflated(lin, W, L, lyap, lam, margin=0.0, dense_max=800, shift_rel=No
     part -Phi_b from M, K, D, the deflation and the feedback as one low-rank term, definiteness by
     :func:`warpsoft.control.inertia.pd_plus_lowrank`; dense cross-check for 2n <= dense_max.
     Returns a warpsoft.control.lmi.ClosedLoopCheck."""
-    from warpsoft.control.lmi import ClosedLoopCheck, dense_closed_loop_matrix
-
     W = np.asarray(W, float)
     L = np.atleast_2d(np.asarray(L, float))
     N, C, AtN, NB = lyap.lowrank(lin)

@@ -245,7 +245,7 @@ class Controller:
             cert.verified = False
             cert.details["unchecked"] = "loaded from a file: pass Controller.load(path, lin) to re-check it on a model"
             return ctrl
-        ly = Lyapunov(**cert.lyapunov) if cert.lyapunov and "base" not in cert.lyapunov else ("energy" if cert.kind.startswith("energy") else None)
+        ly = Lyapunov(**cert.lyapunov) if cert.lyapunov else ("energy" if cert.kind.startswith("energy") else None)
         if ly is None:
             raise FileFormatError(f"{path}: the certificate does not name its Lyapunov function; it cannot be re-checked")
         ctrl.certificate = certify(lin, ctrl, ctrl.L, ly, decay=cert.lam, margin=cert.margin, dt=cert.dt)
@@ -448,8 +448,10 @@ def open_loop_certificate(lin, proj, lyapunov=None, dt=None, family="deflated"):
     elif lyapunov is None:
         lyapunov = choose_lyapunov(lin, family=family, closed_loop=False).lyapunov
     lyap = lyapunov if isinstance(lyapunov, DeflatedLyapunov) else as_lyapunov(lyapunov)
-    if rate is None or dt is not None:
-        rate = open_loop_decay(lin, lyapunov=lyap, dt=dt) if rate is None else sampled.sampled_rate(rate, float(dt))
+    if rate is None:
+        rate = open_loop_decay(lin, lyapunov=lyap, dt=dt)
+    elif dt is not None:
+        rate = sampled.sampled_rate(rate, float(dt))
     m = lmi.system_matrices(lin)[3].shape[0]
     r = proj.Wv.shape[1] + proj.Wd.shape[1]
     # 5% below the bracketed rate: at the rate itself the matrix is singular and no check decides, and

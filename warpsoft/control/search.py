@@ -31,7 +31,8 @@ from warpsoft.control.lyapunov import Lyapunov, system_matrices
 from warpsoft.errors import InvalidEps, LMIInfeasible, Undecided
 
 __all__ = ["ModalSurrogate", "modal_surrogate", "rayleigh_fit", "choose", "choose_lyapunov", "LyapunovChoice",
-           "choose_eps", "EpsChoice", "choose_fast_base", "surrogate_fast_basis"]
+           "choose_eps", "EpsChoice", "choose_fast_base", "surrogate_fast_basis",
+           "surrogate_state_matrix"]
 
 # surrogate size: computed modes and synthetic stiff modes
 SURROGATE_MODES = 16
@@ -295,13 +296,17 @@ def _search(sur, closed_loop, dt, family):
     return lyap, best, ev, objective
 
 
-def surrogate_fast_basis(sur, q):
-    """An orthonormal real basis of the surrogate's fast invariant subspace: the span of every
-    eigen-direction of its A but the q slowest (warpsoft.control.deflation deflates those)."""
-    K, D = sur.lin.K.toarray(), sur.lin.D.toarray()          # M = I: modal coordinates
+def surrogate_state_matrix(sur):
+    """The surrogate's A = [[-D, -K], [I, 0]] (dense; M = I: modal coordinates)."""
+    K, D = sur.lin.K.toarray(), sur.lin.D.toarray()
     ns = K.shape[0]
-    A = np.block([[-D, -K], [np.eye(ns), np.zeros((ns, ns))]])
-    lam, X = np.linalg.eig(A)
+    return np.block([[-D, -K], [np.eye(ns), np.zeros((ns, ns))]])
+
+
+def surrogate_fast_basis(lam, X, q):
+    """An orthonormal real basis of the surrogate's fast invariant subspace, from its A's eigenvalues
+    lam and eigenvectors X: the span of every eigen-direction but the q slowest
+    (warpsoft.control.deflation deflates those)."""
     order = np.argsort(-lam.real, kind="stable")
     X = X[:, order[q:]]
     U, s, _ = np.linalg.svd(np.hstack([X.real, X.imag]), full_matrices=False)
@@ -313,10 +318,9 @@ def choose_fast_base(lin, q, surrogate=None, cap=1.25):
     rate on the surrogate's fast invariant subspace (all but its q slowest eigen-directions), capped
     at `cap` times the surrogate's own 2 alpha (more buys no rate, and the cap keeps c moderate)."""
     sur = surrogate or modal_surrogate(lin)
-    Vf = surrogate_fast_basis(sur, q)
-    K, D = sur.lin.K.toarray(), sur.lin.D.toarray()
-    ns = K.shape[0]
-    two_alpha = -2.0 * np.linalg.eigvals(np.block([[-D, -K], [np.eye(ns), np.zeros((ns, ns))]])).real.max()
+    lam, X = np.linalg.eig(surrogate_state_matrix(sur))
+    Vf = surrogate_fast_basis(lam, X, q)
+    two_alpha = -2.0 * lam.real.max()
 
     def rate(ly):
         P, SPA = ly.P(sur.lin).toarray(), ly.sym_PA(sur.lin).toarray()
